@@ -1,0 +1,234 @@
+"""Checkpoints of a run folder: the only module that touches orbax.
+
+    runs/<config>-<timestamp>/checkpoints/<step>/{params,train_state,assets}
+    runs/<config>-<timestamp>/best.json        {"step": s, "val_loss": v} of the best validation
+
+`params` is the pure dict of the model's full state (Params and frozen BatchNorm statistics),
+`train_state` holds {"step", "rng", "opt_state"} (the optimizer state as a flat dict of its leaves,
+rebuilt on restore against a freshly initialised optimizer), `assets` holds the config JSON, the
+NormStats JSON and the dataset meta. Orbax writes each step into a temporary folder and renames
+it when complete, so a killed run never leaves a half-written step that looks finished; a step
+damaged later (truncated copy, full disk) is skipped with a warning in favour of the previous one.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from actjax.config import Config
+from actjax.normalize import NormStats
+
+ITEMS = ("params", "train_state", "assets")
+BEST_FILE = "best.json"
+CHECKPOINT_DIR = "checkpoints"
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint, or one that belongs to another config; the message says what to do."""
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir).absolute() / CHECKPOINT_DIR
+
+
+def make_manager(run_dir: str | Path, keep: int = 3, *, read_only: bool = False) -> ocp.CheckpointManager:
+    """Keeps the `keep` latest steps plus the best-validation one (metric "val_loss", lower is better)."""
+    policy = ocp.checkpoint_managers.AnyPreservationPolicy([
+        ocp.checkpoint_managers.LatestN(keep),
+        ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
+                                      keep_checkpoints_without_metrics=False),
+    ])
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=policy,
+        # Synchronous saves: a step is complete on disk before training moves on, so best.json
+        # never names a step that a kill could lose.
+        enable_async_checkpointing=False,
+        create=not read_only,
+        read_only=read_only,
+    )
+    return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
+
+
+def flatten_opt_state(opt_state) -> dict[str, Any]:
+    """Optimizer state as {"00000": leaf, ...}: a pure dict whatever optax's node types are."""
+    return {f"{i:05d}": leaf for i, leaf in enumerate(jax.tree.leaves(opt_state))}
+
+
+def unflatten_opt_state(like, flat: dict[str, Any]):
+    leaves, treedef = jax.tree.flatten(like)
+    if len(flat) != len(leaves):
+        raise CheckpointError(
+            f"the checkpoint's optimizer state has {len(flat)} arrays but this optimizer has "
+            f"{len(leaves)}; the optimizer settings changed (lr_backbone 0 vs > 0, grad_clip "
+            "on/off?). Resume with the run's original train settings"
+        )
+    return jax.tree.unflatten(treedef, [flat[k] for k in sorted(flat)])
+
+
+def make_assets(config: Config, norm_stats: NormStats, dataset_meta: str | None = None) -> dict:
+    out = {"config": json.loads(config.to_json()), "norm_stats": json.loads(norm_stats.to_json())}
+    if dataset_meta is not None:
+        out["dataset_meta"] = json.loads(dataset_meta)
+    return out
+
+
+def save(manager: ocp.CheckpointManager, step: int, *, params: dict, train_state: dict,
+         assets: dict, val_loss: float | None = None) -> None:
+    """Write step `step` (all processes must call it; orbax coordinates multi-host writes)."""
+    manager.save(
+        int(step),
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(params),
+            train_state=ocp.args.StandardSave(train_state),
+            assets=ocp.args.JsonSave(assets),
+        ),
+        metrics=None if val_loss is None else {"val_loss": float(val_loss)},
+        force=True,
+    )
+    manager.wait_until_finished()
+
+
+def write_best(run_dir: str | Path, step: int, val_loss: float) -> None:
+    path = Path(run_dir) / BEST_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"step": int(step), "val_loss": float(val_loss)}))
+    tmp.replace(path)
+
+
+def read_best(run_dir: str | Path) -> dict | None:
+    path = Path(run_dir) / BEST_FILE
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        warnings.warn(f"{path} is unreadable; using the latest checkpoint instead", stacklevel=2)
+        return None
+
+
+def _steps(manager: ocp.CheckpointManager, run_dir: Path) -> list[int]:
+    steps = sorted(manager.all_steps(), reverse=True)
+    if not steps:
+        raise CheckpointError(
+            f"no checkpoints in {checkpoint_dir(run_dir)}; train first (python -m actjax.train) or "
+            "check the run folder"
+        )
+    return steps
+
+
+def read_assets(manager: ocp.CheckpointManager, step: int) -> tuple[Config, NormStats, dict]:
+    restored = manager.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))
+    assets = restored["assets"]
+    config = Config.from_json(json.dumps(assets["config"]))
+    stats = NormStats.from_json(json.dumps(assets["norm_stats"]))
+    return config, stats, assets
+
+
+def describe_mismatch(saved: Config, wanted: Config) -> list[str]:
+    """Differences that make a checkpoint unusable for `wanted` (variant, model shape)."""
+    diffs = []
+    if saved.variant != wanted.variant:
+        diffs.append(f"variant: checkpoint {saved.variant.value!r} vs config {wanted.variant.value!r}")
+    sm, wm = json.loads(saved.to_json())["model"], json.loads(wanted.to_json())["model"]
+    # Settings that don't change parameter shapes or meaning.
+    for key in ("dropout", "compute_dtype", "backbone_weights"):
+        sm.pop(key), wm.pop(key)
+    for key in sm:
+        if sm[key] != wm.get(key):
+            diffs.append(f"model.{key}: checkpoint {sm[key]!r} vs config {wm.get(key)!r}")
+    return diffs
+
+
+def check_compatible(saved: Config, wanted: Config, where: str) -> None:
+    diffs = describe_mismatch(saved, wanted)
+    if diffs:
+        raise CheckpointError(
+            f"{where} holds a checkpoint of config {saved.name!r} that does not fit config "
+            f"{wanted.name!r}: " + "; ".join(diffs) + ". Use the checkpoint's own config (Policy.load "
+            "does) or train a new run"
+        )
+
+
+def restore(run_dir: str | Path, make_targets: Callable[[Config], tuple[dict, dict]], *,
+            step: int | None = None, config: Config | None = None, items=("params", "train_state"),
+            keep: int = 3) -> tuple[int, Config, NormStats, dict]:
+    """Restore a step with fallback to older steps when the newest is damaged.
+
+    `make_targets(saved_config)` returns (abstract params, abstract train_state) pytrees of
+    ShapeDtypeStructs (with shardings) to restore into. `step=None` tries the best-validation
+    step (if recorded), then the others newest first. `config` given: refuse a checkpoint of
+    another variant or model shape. Returns (step, saved config, norm stats, restored items).
+    """
+    run_dir = Path(run_dir)
+    if not checkpoint_dir(run_dir).exists():
+        raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder; is it a run folder of "
+                              "python -m actjax.train?")
+    manager = make_manager(run_dir, keep, read_only=True)
+    try:
+        available = _steps(manager, run_dir)
+        if step is not None:
+            if int(step) not in available:
+                raise CheckpointError(f"no checkpoint of step {step} in {run_dir}; it has steps "
+                                      f"{sorted(available)}")
+            candidates = [int(step)]
+        else:
+            best = read_best(run_dir)
+            first = [best["step"]] if best and best["step"] in available else []
+            candidates = first + [s for s in available if s not in first]
+        errors = []
+        for s in candidates:
+            try:
+                saved, stats, _ = read_assets(manager, s)
+            except Exception as e:  # damaged assets: same treatment as damaged arrays
+                errors.append(f"step {s}: {type(e).__name__}: {e}")
+                continue
+            if config is not None:
+                check_compatible(saved, config, str(run_dir))
+            params_t, state_t = make_targets(saved)
+            targets = {"params": params_t, "train_state": state_t}
+            try:
+                restored = manager.restore(s, args=ocp.args.Composite(
+                    **{k: ocp.args.StandardRestore(targets[k]) for k in items}))
+            except Exception as e:
+                errors.append(f"step {s}: {type(e).__name__}: {str(e)[:300]}")
+                continue
+            if errors:
+                warnings.warn(
+                    f"checkpoint(s) unreadable in {run_dir} ({'; '.join(errors)}); fell back to "
+                    f"step {s}", stacklevel=2)
+            return s, saved, stats, {k: restored[k] for k in items}
+        raise CheckpointError(
+            f"no readable checkpoint in {run_dir}: " + "; ".join(errors) +
+            ". The files are damaged; retrain or restore them from a backup"
+        )
+    finally:
+        manager.close()
+
+
+def load_for_inference(run_dir: str | Path, step: int | None = None, config: Config | None = None
+                       ) -> tuple[Config, dict, NormStats]:
+    """(Config, params pure dict, NormStats) of a run; step None = best validation, else latest.
+
+    Params are numpy arrays on the host (Policy puts them on its device).
+    """
+    from actjax.model import abstract_model
+
+    def targets(saved: Config):
+        _, state = abstract_model(saved.model)
+        from flax import nnx
+
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        pure = nnx.to_pure_dict(state)
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), pure), None
+
+    _, saved, stats, items = restore(run_dir, targets, step=step, config=config, items=("params",))
+    params = jax.tree.map(np.asarray, items["params"])
+    return saved, params, stats

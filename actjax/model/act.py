@@ -1,0 +1,191 @@
+"""ACT: a CVAE whose decoder is a DETR-style transformer over image, joint-state and latent tokens.
+
+Token layout (LeRobot's, which equals the original up to token order):
+- CVAE encoder: [CLS, joint state, action_1..k] with a fixed 1D sine table; CLS output -> (mu, logvar).
+- transformer encoder: [latent, joint state, (env state), camera features...] with learned 1D
+  positions for the first tokens and the same 2D sine table for every camera's feature map.
+- decoder: k zero queries plus learned query positions, cross-attending to the encoder output.
+
+The joint state is qpos, or qpos ⊕ effort for the +τ variants, projected by one Linear
+(`robot_state_input_proj`, shared by both encoders unless `shared_state_proj=False`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from actjax.config import ModelConfig
+from actjax.model.posemb import sine_table_1d, sine_table_2d
+from actjax.model.resnet import ResNet18
+from actjax.model.transformer import Decoder, Encoder, Keys, linear
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+_EMBED_INIT = nnx.initializers.normal(1.0)  # torch nn.Embedding default N(0, 1)
+
+
+class ACT(nnx.Module):
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        c = config
+        self.config = c
+        d = c.hidden_dim
+        dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
+        enc_args = (d, c.ff_dim, c.n_heads, c.dropout, c.pre_norm, dtype)
+
+        # Vision: one ResNet18 shared by all cameras, then a 1x1 projection to the hidden width.
+        if c.camera_names:
+            self.backbone = ResNet18(c.backbone_norm, dtype, rngs=rngs)
+            self.encoder_img_feat_input_proj = linear(ResNet18.out_channels, d, dtype, rngs)
+        else:
+            self.backbone = None
+            self.encoder_img_feat_input_proj = None
+
+        # Joint-state projection(s): (joint_dim + effort_dim) -> hidden.
+        if c.shared_state_proj:
+            self.robot_state_input_proj = linear(c.state_dim, d, dtype, rngs)
+        else:
+            self.vae_encoder_robot_state_input_proj = linear(c.state_dim, d, dtype, rngs)
+            self.encoder_robot_state_input_proj = linear(c.state_dim, d, dtype, rngs)
+
+        # CVAE encoder.
+        self.vae_encoder = Encoder(c.n_vae_encoder_layers, *enc_args, rngs=rngs)
+        self.vae_encoder_cls_embed = nnx.Embed(1, d, embedding_init=_EMBED_INIT, rngs=rngs)
+        self.vae_encoder_action_input_proj = linear(c.action_dim, d, dtype, rngs)
+        self.vae_encoder_latent_output_proj = linear(d, 2 * c.latent_dim, dtype, rngs)
+
+        # Transformer encoder.
+        self.encoder_latent_input_proj = linear(c.latent_dim, d, dtype, rngs)
+        if c.env_state_dim:
+            self.encoder_env_state_input_proj = linear(c.env_state_dim, d, dtype, rngs)
+        else:
+            self.encoder_env_state_input_proj = None
+        n_1d = 2 + (1 if c.env_state_dim else 0)
+        self.encoder_1d_feature_pos_embed = nnx.Embed(n_1d, d, embedding_init=_EMBED_INIT, rngs=rngs)
+        self.encoder = Encoder(c.n_encoder_layers, *enc_args, rngs=rngs)
+
+        # Decoder and head.
+        self.decoder = Decoder(c.n_decoder_layers, *enc_args, rngs=rngs)
+        self.decoder_pos_embed = nnx.Embed(c.chunk, d, embedding_init=_EMBED_INIT, rngs=rngs)
+        self.action_head = linear(d, c.action_dim, dtype, rngs)
+
+    # ------------------------------------------------------------------------------------------
+    def __call__(
+        self,
+        obs: dict,
+        action: jax.Array | None = None,
+        action_is_pad: jax.Array | None = None,
+        *,
+        key: jax.Array | None = None,
+        train: bool = False,
+    ):
+        """Predict a normalised action chunk.
+
+        obs: observation dict with qpos/effort/env_state already normalised, images uint8.
+        action, action_is_pad: the target chunk (B, k, A) / (B, k); given, the CVAE encoder
+            infers z's posterior; z is sampled when `key` is given, else z = mu. Without an
+            action, z = 0 (inference).
+        train: dropout on (needs `key`).
+        Returns (pred (B, k, A) float32, (mu, logvar) or (None, None)). Any leading batch shape
+        of the observation is kept.
+        """
+        c = self.config
+        c.check_obs(obs)
+        if train and key is None:
+            raise ValueError("ACT(..., train=True) needs key= for dropout and latent sampling")
+        batch_shape = tuple(obs["qpos"].shape[:-1])
+        obs = jax.tree.map(lambda x: x.reshape(-1, *x.shape[len(batch_shape):]), obs)
+        b = obs["qpos"].shape[0]
+        dropout_keys = Keys(jax.random.fold_in(key, 1)) if train else None
+
+        state = obs["qpos"].astype(jnp.float32)
+        if c.effort_dim:
+            state = jnp.concatenate([state, obs["effort"].astype(jnp.float32)], axis=-1)
+
+        if action is not None:
+            action = jnp.asarray(action, jnp.float32)
+            if action.shape[-2:] != (c.chunk, c.action_dim):
+                raise ValueError(
+                    f"action must have shape (..., {c.chunk}, {c.action_dim}), got {action.shape}"
+                )
+            action = action.reshape(b, c.chunk, c.action_dim)
+            if action_is_pad is None:
+                action_is_pad = jnp.zeros((b, c.chunk), bool)
+            action_is_pad = jnp.asarray(action_is_pad).reshape(b, c.chunk)
+            mu, logvar = self._posterior(state, action, action_is_pad, dropout_keys)
+            if key is not None:
+                eps = jax.random.normal(jax.random.fold_in(key, 0), mu.shape, mu.dtype)
+                z = mu + jnp.exp(0.5 * logvar) * eps
+            else:
+                z = mu
+        else:
+            mu = logvar = None
+            z = jnp.zeros((b, c.latent_dim), jnp.float32)
+
+        tokens, pos = self._encoder_inputs(obs, state, z)
+        memory = self.encoder(tokens, pos, None, dropout_keys)
+
+        query_pos = jnp.broadcast_to(self.decoder_pos_embed.embedding[...][None], (b, c.chunk, c.hidden_dim))
+        queries = jnp.zeros((b, c.chunk, c.hidden_dim), jnp.float32)
+        n_effective = 1 if c.decoder_output == "first" else c.n_decoder_layers
+        hidden = self.decoder(queries, memory, query_pos, pos, n_effective, dropout_keys)
+        pred = self.action_head(hidden).astype(jnp.float32)
+
+        pred = pred.reshape(*batch_shape, c.chunk, c.action_dim)
+        if mu is not None:
+            mu = mu.reshape(*batch_shape, c.latent_dim)
+            logvar = logvar.reshape(*batch_shape, c.latent_dim)
+        return pred, (mu, logvar)
+
+    # ------------------------------------------------------------------------------------------
+    def _state_proj(self, which: str):
+        if self.config.shared_state_proj:
+            return self.robot_state_input_proj
+        return self.vae_encoder_robot_state_input_proj if which == "vae" else self.encoder_robot_state_input_proj
+
+    def _posterior(self, state, action, action_is_pad, keys):
+        c = self.config
+        b = state.shape[0]
+        cls = jnp.broadcast_to(self.vae_encoder_cls_embed.embedding[...][None], (b, 1, c.hidden_dim))
+        state_tok = self._state_proj("vae")(state)[:, None].astype(jnp.float32)
+        action_tok = self.vae_encoder_action_input_proj(action).astype(jnp.float32)
+        tokens = jnp.concatenate([cls, state_tok, action_tok], axis=1)
+        pos = jnp.asarray(sine_table_1d(2 + c.chunk, c.hidden_dim))[None]
+        # CLS and joint state are never padding; padded actions are masked out as keys.
+        mask = jnp.concatenate([jnp.ones((b, 2), bool), ~action_is_pad.astype(bool)], axis=1)
+        out = self.vae_encoder(tokens, pos, mask, keys)[:, 0]
+        stats = self.vae_encoder_latent_output_proj(out).astype(jnp.float32)
+        return stats[:, : c.latent_dim], stats[:, c.latent_dim :]
+
+    def _encoder_inputs(self, obs, state, z):
+        c = self.config
+        b = state.shape[0]
+        tokens = [
+            self.encoder_latent_input_proj(z)[:, None],
+            self._state_proj("encoder")(state)[:, None],
+        ]
+        if c.env_state_dim:
+            tokens.append(self.encoder_env_state_input_proj(obs["env_state"].astype(jnp.float32))[:, None])
+        pos_1d = self.encoder_1d_feature_pos_embed.embedding[...]
+        pos = [jnp.broadcast_to(pos_1d[None], (b, *pos_1d.shape))]
+        if c.camera_names:
+            feats = self._image_features(obs["images"])  # (B, cams * h * w, D)
+            tokens.append(feats)
+            fh, fw = c.feature_map_size
+            cam_pos = np.tile(sine_table_2d(fh, fw, c.hidden_dim), (len(c.camera_names), 1))
+            pos.append(jnp.broadcast_to(jnp.asarray(cam_pos)[None], (b, *cam_pos.shape)))
+        tokens = jnp.concatenate([t.astype(jnp.float32) for t in tokens], axis=1)
+        return tokens, jnp.concatenate(pos, axis=1)
+
+    def _image_features(self, images: dict):
+        c = self.config
+        # All cameras through the one backbone as a single batch.
+        x = jnp.stack([images[name] for name in c.camera_names], axis=1)  # (B, N, H, W, 3)
+        b, n = x.shape[:2]
+        x = x.reshape(b * n, *x.shape[2:]).astype(jnp.float32) / 255.0
+        x = (x - IMAGENET_MEAN) / IMAGENET_STD
+        feats = self.encoder_img_feat_input_proj(self.backbone(x))  # (B*N, h, w, D)
+        return feats.reshape(b, -1, c.hidden_dim)

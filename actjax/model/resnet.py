@@ -1,0 +1,99 @@
+"""ResNet18 trunk (conv1 .. layer4) with PyTorch-exact padding, NHWC.
+
+Module and variable names follow torchvision (`conv1`, `bn1`, `layer1.0.conv1`,
+`layer2.0.downsample.0`, ...) so converted weights map one to one; Flax kernels are HWIO.
+Frozen BatchNorm keeps weight, bias and running statistics as `FrozenStat` variables (not
+`nnx.Param`): constants in the train step, never updated. `norm="group_norm"` swaps in learnable
+GroupNorm for training from scratch (frozen BN at identity statistics can never adapt).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+BN_EPS = 1e-5  # torchvision FrozenBatchNorm2d
+
+
+class FrozenStat(nnx.Variable):
+    """A non-trainable constant (frozen BatchNorm buffers)."""
+
+
+class FrozenBatchNorm(nnx.Module):
+    def __init__(self, channels: int):
+        self.weight = FrozenStat(jnp.ones((channels,), jnp.float32))
+        self.bias = FrozenStat(jnp.zeros((channels,), jnp.float32))
+        self.running_mean = FrozenStat(jnp.zeros((channels,), jnp.float32))
+        self.running_var = FrozenStat(jnp.ones((channels,), jnp.float32))
+
+    def __call__(self, x):
+        scale = self.weight[...] * jax.lax.rsqrt(self.running_var[...] + BN_EPS)
+        shift = self.bias[...] - self.running_mean[...] * scale
+        return x * scale.astype(x.dtype) + shift.astype(x.dtype)
+
+
+def _norm(kind: str, channels: int, rngs: nnx.Rngs):
+    if kind == "frozen_bn":
+        return FrozenBatchNorm(channels)
+    if kind == "group_norm":
+        # LeRobot's diffusion-policy choice: groups of 16 channels.
+        return nnx.GroupNorm(channels, num_groups=channels // 16, epsilon=BN_EPS, rngs=rngs)
+    raise ValueError(f"unknown backbone norm {kind!r}; use 'frozen_bn' or 'group_norm'")
+
+
+def _conv(cin, cout, k, stride, pad, dtype, rngs):
+    # torchvision init: kaiming normal, fan_out, ReLU gain.
+    return nnx.Conv(
+        cin, cout, kernel_size=(k, k), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
+        use_bias=False, dtype=dtype, param_dtype=jnp.float32,
+        kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
+        rngs=rngs,
+    )
+
+
+class BasicBlock(nnx.Module):
+    def __init__(self, cin: int, cout: int, stride: int, norm: str, dtype, rngs: nnx.Rngs):
+        self.conv1 = _conv(cin, cout, 3, stride, 1, dtype, rngs)
+        self.bn1 = _norm(norm, cout, rngs)
+        self.conv2 = _conv(cout, cout, 3, 1, 1, dtype, rngs)
+        self.bn2 = _norm(norm, cout, rngs)
+        if stride != 1 or cin != cout:
+            self.downsample = nnx.List([_conv(cin, cout, 1, stride, 0, dtype, rngs), _norm(norm, cout, rngs)])
+        else:
+            self.downsample = None
+
+    def __call__(self, x):
+        y = jax.nn.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        if self.downsample is not None:
+            conv, bn = self.downsample
+            x = bn(conv(x))
+        return jax.nn.relu(y + x)
+
+
+class ResNet18(nnx.Module):
+    """(N, H, W, 3) normalised float images -> (N, ceil-ish H/32, W/32, 512) layer4 features."""
+
+    out_channels = 512
+
+    def __init__(self, norm: str = "frozen_bn", dtype=jnp.float32, *, rngs: nnx.Rngs):
+        self.conv1 = _conv(3, 64, 7, 2, 3, dtype, rngs)
+        self.bn1 = _norm(norm, 64, rngs)
+        widths = (64, 128, 256, 512)
+        cin = 64
+        for i, w in enumerate(widths):
+            stride = 1 if i == 0 else 2
+            blocks = nnx.List([BasicBlock(cin, w, stride, norm, dtype, rngs), BasicBlock(w, w, 1, norm, dtype, rngs)])
+            setattr(self, f"layer{i + 1}", blocks)
+            cin = w
+        self.dtype = dtype
+
+    def __call__(self, x):
+        x = jax.nn.relu(self.bn1(self.conv1(x.astype(self.dtype))))
+        # torch MaxPool2d(3, 2, padding=1) pads with -inf.
+        x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for name in ("layer1", "layer2", "layer3", "layer4"):
+            for block in getattr(self, name):
+                x = block(x)
+        return x

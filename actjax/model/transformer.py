@@ -1,0 +1,194 @@
+"""DETR-style transformer used by ACT: position added to queries and keys only, never values.
+
+Names follow LeRobot's ACT (`self_attn`, `multihead_attn`, `linear1`, `linear2`, `norm1..3`) with
+torch's fused `in_proj` split into `q_proj`/`k_proj`/`v_proj`. Post-norm by default (the
+original's), pre-norm optional. Dropout (attention probabilities, residual branches, FFN hidden)
+draws from a `Keys` stream and is off when `keys is None`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+# Transformer matrices: xavier_uniform, as DETR / LeRobot reset them; attention biases zero.
+XAVIER = nnx.initializers.xavier_uniform()
+
+
+class Keys:
+    """A deterministic stream of PRNG keys: the n-th call returns fold_in(key, n)."""
+
+    def __init__(self, key: jax.Array):
+        self.key = key
+        self.count = 0
+
+    def __call__(self) -> jax.Array:
+        self.count += 1
+        return jax.random.fold_in(self.key, self.count)
+
+
+def dropout(x, rate: float, keys: Keys | None):
+    if keys is None or rate == 0.0:
+        return x
+    keep = jax.random.bernoulli(keys(), 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
+
+
+def torch_bias_init(fan_in: int):
+    """torch.nn.Linear's default bias init, U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in)
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def linear(din: int, dout: int, dtype, rngs: nnx.Rngs, *, xavier: bool = False, zero_bias: bool = False):
+    """nnx.Linear with torch's default init (or xavier), float32 params, `dtype` compute."""
+    kernel_init = XAVIER if xavier else nnx.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
+    bias_init = nnx.initializers.zeros_init() if zero_bias else torch_bias_init(din)
+    return nnx.Linear(
+        din, dout, dtype=dtype, param_dtype=jnp.float32, kernel_init=kernel_init,
+        bias_init=bias_init, rngs=rngs,
+    )
+
+
+def layer_norm(dim: int, rngs: nnx.Rngs):
+    # Statistics in float32 even under bfloat16 compute (torch LayerNorm eps).
+    return nnx.LayerNorm(dim, epsilon=1e-5, dtype=jnp.float32, param_dtype=jnp.float32, rngs=rngs)
+
+
+class MultiHeadAttention(nnx.Module):
+    def __init__(self, dim: int, n_heads: int, dropout_rate: float, dtype, rngs: nnx.Rngs):
+        self.q_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
+        self.k_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
+        self.v_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
+        self.out_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
+        self.n_heads = n_heads
+        self.dropout_rate = dropout_rate
+
+    def __call__(self, q, k, v, mask=None, keys: Keys | None = None):
+        """q (B, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend."""
+        b, lq, d = q.shape
+        h = self.n_heads
+
+        def heads(x):
+            return x.reshape(b, x.shape[1], h, d // h)
+
+        q, k, v = heads(self.q_proj(q)), heads(self.k_proj(k)), heads(self.v_proj(v))
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
+        logits = logits / math.sqrt(d // h)
+        if mask is not None:
+            logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+        probs = jax.nn.softmax(logits, axis=-1)
+        probs = dropout(probs, self.dropout_rate, keys).astype(v.dtype)
+        out = jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, lq, d)
+        return self.out_proj(out)
+
+
+def _with_pos(x, pos):
+    return x if pos is None else x + pos
+
+
+class EncoderLayer(nnx.Module):
+    def __init__(self, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs):
+        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs)
+        self.linear1 = linear(dim, ff_dim, dtype, rngs, xavier=True)
+        self.linear2 = linear(ff_dim, dim, dtype, rngs, xavier=True)
+        self.norm1 = layer_norm(dim, rngs)
+        self.norm2 = layer_norm(dim, rngs)
+        self.dropout_rate = dropout_rate
+        self.pre_norm = pre_norm
+
+    def _ff(self, x, keys):
+        hidden = dropout(jax.nn.relu(self.linear1(x)), self.dropout_rate, keys)
+        return self.linear2(hidden)
+
+    def __call__(self, x, pos, mask=None, keys: Keys | None = None):
+        r = self.dropout_rate
+        if self.pre_norm:
+            y = self.norm1(x)
+            qk = _with_pos(y, pos)
+            x = x + dropout(self.self_attn(qk, qk, y, mask, keys), r, keys)
+            x = x + dropout(self._ff(self.norm2(x), keys), r, keys)
+            return x
+        qk = _with_pos(x, pos)
+        x = self.norm1(x + dropout(self.self_attn(qk, qk, x, mask, keys), r, keys))
+        x = self.norm2(x + dropout(self._ff(x, keys), r, keys))
+        return x
+
+
+class DecoderLayer(nnx.Module):
+    def __init__(self, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs):
+        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs)
+        self.multihead_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs)
+        self.linear1 = linear(dim, ff_dim, dtype, rngs, xavier=True)
+        self.linear2 = linear(ff_dim, dim, dtype, rngs, xavier=True)
+        self.norm1 = layer_norm(dim, rngs)
+        self.norm2 = layer_norm(dim, rngs)
+        self.norm3 = layer_norm(dim, rngs)
+        self.dropout_rate = dropout_rate
+        self.pre_norm = pre_norm
+
+    def _ff(self, x, keys):
+        hidden = dropout(jax.nn.relu(self.linear1(x)), self.dropout_rate, keys)
+        return self.linear2(hidden)
+
+    def __call__(self, x, memory, query_pos, memory_pos, keys: Keys | None = None):
+        r = self.dropout_rate
+        if self.pre_norm:
+            y = self.norm1(x)
+            qk = _with_pos(y, query_pos)
+            x = x + dropout(self.self_attn(qk, qk, y, None, keys), r, keys)
+            y = self.norm2(x)
+            x = x + dropout(
+                self.multihead_attn(_with_pos(y, query_pos), _with_pos(memory, memory_pos), memory, None, keys),
+                r, keys,
+            )
+            x = x + dropout(self._ff(self.norm3(x), keys), r, keys)
+            return x
+        qk = _with_pos(x, query_pos)
+        x = self.norm1(x + dropout(self.self_attn(qk, qk, x, None, keys), r, keys))
+        cross = self.multihead_attn(_with_pos(x, query_pos), _with_pos(memory, memory_pos), memory, None, keys)
+        x = self.norm2(x + dropout(cross, r, keys))
+        x = self.norm3(x + dropout(self._ff(x, keys), r, keys))
+        return x
+
+
+class Encoder(nnx.Module):
+    """Stack of encoder layers; a final LayerNorm only with pre-norm (as DETR / LeRobot)."""
+
+    def __init__(self, n_layers, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs):
+        self.layers = nnx.List(
+            [EncoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs) for _ in range(n_layers)]
+        )
+        self.norm = layer_norm(dim, rngs) if pre_norm else None
+
+    def __call__(self, x, pos, mask=None, keys: Keys | None = None):
+        for layer in self.layers:
+            x = layer(x, pos, mask, keys)
+        return self.norm(x) if self.norm is not None else x
+
+
+class Decoder(nnx.Module):
+    """Stack of decoder layers followed by a LayerNorm (always, as DETR / LeRobot).
+
+    `n_effective` < len(layers) reproduces the original ACT, which feeds only the first layer's
+    (normed) output to the action head: the later layers cannot affect the output, so they are
+    not run (their parameters exist, get no gradient, and keep checkpoints interchangeable).
+    """
+
+    def __init__(self, n_layers, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs):
+        self.layers = nnx.List(
+            [DecoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs) for _ in range(n_layers)]
+        )
+        self.norm = layer_norm(dim, rngs)
+
+    def __call__(self, x, memory, query_pos, memory_pos, n_effective: int, keys: Keys | None = None):
+        for layer in list(self.layers)[:n_effective]:
+            x = layer(x, memory, query_pos, memory_pos, keys)
+        return self.norm(x)

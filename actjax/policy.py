@@ -1,0 +1,324 @@
+"""Policy runtime: one compiled chunk function, temporal ensembling and chunk execution.
+
+    policy = Policy.load(run_dir)                 # or Policy(config, params, norm_stats)
+    chunk = policy.infer_chunk(obs)               # numpy (B, k, A), real units, z = 0
+    ctrl = policy.controller()                    # per config.runtime
+    carry = ctrl.init(batch_size)
+    carry, action = ctrl.step(policy.params, carry, obs)   # pure; jit / vmap / lax.scan it
+
+`chunk_fn(params, obs)` is a pure function (NNX merged inside plain `jax.jit`); observations and
+actions are in real units and normalisation happens inside it. Benchmark:
+`python -m actjax.policy --config aloha_solo_act_o_tau --bench`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from actjax.config import Config, ModelConfig
+from actjax.model import abstract_model, merge_params
+from actjax.normalize import NormStats
+
+
+def select_obs(model_config: ModelConfig, obs: dict) -> dict:
+    """The part of an observation dict the model reads (drops qvel, extra cameras, ...)."""
+    keys = ["qpos"]
+    if model_config.effort_dim:
+        keys.append("effort")
+    if model_config.env_state_dim:
+        keys.append("env_state")
+    model_config.check_obs(obs)
+    out = {k: obs[k] for k in keys}
+    if model_config.camera_names:
+        out["images"] = {c: obs["images"][c] for c in model_config.camera_names}
+    return out
+
+
+def make_chunk_fn(
+    config: Config, graphdef: nnx.GraphDef, norm_stats: NormStats
+) -> Callable[[nnx.State, dict], jax.Array]:
+    """Pure `(params, obs) -> chunk` in real units with z = 0 (not jitted)."""
+    model_config = config.model
+
+    def chunk_fn(params: nnx.State, obs: dict) -> jax.Array:
+        obs = select_obs(model_config, obs)
+        obs = jax.tree.map(jnp.asarray, obs)
+        low_dim = {k: v.astype(jnp.float32) for k, v in obs.items() if k != "images"}
+        obs_norm = {**norm_stats.normalize_obs(low_dim), **({"images": obs["images"]} if "images" in obs else {})}
+        model = nnx.merge(graphdef, params)
+        pred, _ = model(obs_norm)
+        return norm_stats.unnormalize_action(pred)
+
+    return chunk_fn
+
+
+# ----------------------------------------------------------------------------------------------
+# Controllers
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """Turns chunk predictions into one action per control step, as a pure step function.
+
+    Temporal ensembling: query every step; the action for step t is the weighted average of all
+    chunk entries predicted for t, weight exp(-k·i) with i = 0 for the oldest prediction. Kept as
+    a fixed-shape online accumulator: weighted sums and weight totals for the next k steps.
+    Chunk execution: query every `n_action_steps` steps (`lax.cond`) and play the chunk.
+
+    `step` works on any leading batch shape of `obs` (including none, under `vmap`), as long as
+    the carry came from `init` with the same batch size.
+    """
+
+    chunk_fn: Callable[[Any, dict], jax.Array]
+    chunk: int
+    action_dim: int
+    temporal_ensemble: bool
+    ensemble_k: float = 0.01
+    n_action_steps: int = 1
+
+    def __post_init__(self):
+        if not 1 <= self.n_action_steps <= self.chunk:
+            raise ValueError(f"n_action_steps must be in [1, chunk={self.chunk}], got {self.n_action_steps}")
+
+    def init(self, batch_size: int | None = 1) -> dict[str, jax.Array]:
+        """A fresh carry (episode start). `batch_size=None` gives an unbatched carry."""
+        lead = () if batch_size is None else (batch_size,)
+        k, a = self.chunk, self.action_dim
+        if self.temporal_ensemble:
+            return {
+                "sum": jnp.zeros((*lead, k, a), jnp.float32),  # Σ w·prediction for steps t..t+k-1
+                "weight": jnp.zeros((*lead, k), jnp.float32),  # Σ w
+                "count": jnp.zeros((*lead, k), jnp.int32),  # predictions so far per future step
+            }
+        return {"chunk": jnp.zeros((*lead, k, a), jnp.float32), "t": jnp.zeros(lead, jnp.int32)}
+
+    def step(self, params, carry: dict, obs: dict) -> tuple[dict, jax.Array]:
+        if self.temporal_ensemble:
+            return self._ensemble_step(params, carry, obs)
+        return self._chunk_step(params, carry, obs)
+
+    def jitted(self) -> Callable:
+        """`jax.jit(step)` with the carry donated, for a control thread."""
+        return jax.jit(self.step, donate_argnums=(1,))
+
+    def _ensemble_step(self, params, carry, obs):
+        chunk = self.chunk_fn(params, obs).astype(jnp.float32)  # (..., k, A)
+        weights = jnp.exp(-self.ensemble_k * jnp.arange(self.chunk, dtype=jnp.float32))
+        w = weights[carry["count"]]  # this prediction's age rank at each future step
+        total = carry["sum"] + w[..., None] * chunk
+        weight = carry["weight"] + w
+        action = total[..., 0, :] / weight[..., 0, None]
+
+        def shift(x):  # drop step t, open an empty slot for step t+k
+            return jnp.concatenate([x[..., 1:], jnp.zeros_like(x[..., :1])], axis=-1)
+
+        new = {
+            "sum": jnp.concatenate([total[..., 1:, :], jnp.zeros_like(total[..., :1, :])], axis=-2),
+            "weight": shift(weight),
+            "count": shift(carry["count"] + 1),
+        }
+        return new, action
+
+    def _chunk_step(self, params, carry, obs):
+        t = carry["t"]
+        due = t % self.n_action_steps == 0
+        chunk = jax.lax.cond(
+            jnp.any(due),
+            lambda: jnp.where(due[..., None, None], self.chunk_fn(params, obs).astype(jnp.float32), carry["chunk"]),
+            lambda: carry["chunk"],
+        )
+        index = (t % self.n_action_steps)[..., None, None]
+        action = jnp.take_along_axis(chunk, jnp.broadcast_to(index, (*chunk.shape[:-2], 1, 1)), axis=-2)[..., 0, :]
+        return {"chunk": chunk, "t": t + 1}, action
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy
+
+
+class Policy:
+    """Params + config + NormStats, with a compiled chunk function warmed up at construction."""
+
+    def __init__(
+        self,
+        config: Config,
+        params: dict | nnx.State,
+        norm_stats: NormStats,
+        *,
+        warmup_batch: int | None = 1,
+    ):
+        norm_stats.check(config.model)
+        self.config = config
+        self.norm_stats = norm_stats
+        graphdef, abstract = abstract_model(config.model)
+        if isinstance(params, nnx.State):
+            params = nnx.to_pure_dict(params)
+        model = merge_params(graphdef, abstract, params)
+        self.graphdef, state = nnx.split(model)
+        self.params: nnx.State = jax.device_put(state)
+        self.chunk_fn = make_chunk_fn(config, self.graphdef, norm_stats)
+        self._infer = jax.jit(self.chunk_fn)
+        self.compile_s: float | None = None
+        self.infer_ms: float | None = None
+        if warmup_batch:
+            start = time.perf_counter()
+            self.infer_chunk(config.model.fake_obs(warmup_batch))
+            self.compile_s = time.perf_counter() - start
+
+    @classmethod
+    def load(cls, run_dir, step: int | None = None, **kwargs) -> Policy:
+        """A policy from a training run folder (best-validation step unless `step` is given)."""
+        from actjax.checkpoint import load_for_inference  # orbax lives behind that one module
+
+        config, params, norm_stats = load_for_inference(run_dir, step)
+        return cls(config, params, norm_stats, **kwargs)
+
+    @classmethod
+    def random_init(cls, config: Config, norm_stats: NormStats | None = None, seed: int = 0, **kwargs) -> Policy:
+        """An untrained policy (benchmarks, tests); identity NormStats unless given."""
+        from actjax.model import ACT
+
+        model = ACT(config.model, rngs=nnx.Rngs(seed))
+        return cls(config, nnx.to_pure_dict(nnx.state(model)), norm_stats or identity_stats(config.model), **kwargs)
+
+    def infer_chunk(self, obs: dict) -> np.ndarray:
+        """Action chunk(s) (..., k, A) in real units for observation(s) with any leading batch shape."""
+        self.config.model.check_obs(obs)
+        start = time.perf_counter()
+        chunk = np.asarray(self._infer(self.params, select_obs(self.config.model, obs)))
+        self.infer_ms = (time.perf_counter() - start) * 1e3
+        return chunk
+
+    def controller(
+        self,
+        temporal_ensemble: bool | None = None,
+        n_action_steps: int | None = None,
+        ensemble_k: float | None = None,
+    ) -> Controller:
+        """A controller per `config.runtime`, with optional overrides."""
+        rt = self.config.runtime
+        chunk = self.config.model.chunk
+        return Controller(
+            chunk_fn=self.chunk_fn,
+            chunk=chunk,
+            action_dim=self.config.model.action_dim,
+            temporal_ensemble=rt.temporal_ensemble if temporal_ensemble is None else temporal_ensemble,
+            ensemble_k=rt.ensemble_k if ensemble_k is None else ensemble_k,
+            n_action_steps=n_action_steps or rt.action_steps(chunk),
+        )
+
+
+def identity_stats(model_config: ModelConfig) -> NormStats:
+    """Mean 0 / std 1 stats of the right widths (untrained policies, benchmarks)."""
+    dims = {"qpos": model_config.joint_dim, "action": model_config.action_dim}
+    if model_config.effort_dim:
+        dims["effort"] = model_config.effort_dim
+    if model_config.env_state_dim:
+        dims["env_state"] = model_config.env_state_dim
+    return NormStats({k: (np.zeros(d), np.ones(d)) for k, d in dims.items()})
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark CLI
+
+
+@dataclasses.dataclass
+class BenchArgs:
+    """Compile time and batch-1 chunk latency of the compiled policy."""
+
+    # Registered config to benchmark (random weights unless --run-dir is given).
+    config: str = "aloha_solo_act_o_tau"
+    # Run the benchmark (the only action so far; kept explicit for `--bench` in docs).
+    bench: bool = False
+    # Camera counts to time (taken in order from the config's cameras, else cam0, cam1, ...).
+    cameras: tuple[int, ...] = (0, 1, 3)
+    # Image (height, width) of every camera.
+    image_size: tuple[int, int] = (480, 640)
+    # Timed runs per setting (after warm-up).
+    runs: int = 20
+    batch: int = 1
+    compute_dtype: str | None = None
+    # Benchmark a trained run instead (its config decides cameras; --cameras is ignored).
+    run_dir: str | None = None
+
+
+def _camera_config(config: Config, n: int, image_size, compute_dtype) -> Config:
+    names = tuple(config.model.camera_names[:n])
+    names += tuple(f"cam{i}" for i in range(len(names), n))
+    model = dataclasses.replace(config.model, camera_names=names, image_size=tuple(image_size))
+    if compute_dtype:
+        model = dataclasses.replace(model, compute_dtype=compute_dtype)
+    return dataclasses.replace(config, model=model)
+
+
+def bench(args: BenchArgs) -> list[dict]:
+    from rich.console import Console
+    from rich.progress import track
+    from rich.table import Table
+
+    from actjax.config import get_config
+
+    console = Console()
+    if args.run_dir:
+        policies = [("run", lambda: Policy.load(args.run_dir, warmup_batch=args.batch))]
+    else:
+        base = get_config(args.config)
+        policies = [
+            (n, lambda n=n: Policy.random_init(_camera_config(base, n, args.image_size, args.compute_dtype), warmup_batch=args.batch))
+            for n in args.cameras
+        ]
+    rows = []
+    for label, make in policies:
+        console.print(f"[bold]{args.config}[/]: building and compiling ({label} cameras) ...")
+        policy = make()
+        obs = policy.config.model.fake_obs(args.batch, seed=1)
+        times = []
+        for _ in track(range(args.runs), description=f"  timing {label} cameras", console=console):
+            policy.infer_chunk(obs)
+            times.append(policy.infer_ms)
+        times.sort()
+        rows.append(
+            {
+                "cameras": len(policy.config.model.camera_names),
+                "tokens": policy.config.model.encoder_seq_len,
+                "compile_s": policy.compile_s,
+                "median_ms": statistics.median(times),
+                "p90_ms": float(np.percentile(times, 90)),
+                "min_ms": times[0],
+            }
+        )
+    table = Table(title=f"{args.config}: batch-{args.batch} chunk latency on {jax.devices()[0].device_kind} ({jax.default_backend()})")
+    for col in ("cameras", "encoder tokens", "compile+first call (s)", "median (ms)", "p90 (ms)", "min (ms)"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(
+            str(r["cameras"]), str(r["tokens"]), f"{r['compile_s']:.1f}", f"{r['median_ms']:.1f}",
+            f"{r['p90_ms']:.1f}", f"{r['min_ms']:.1f}",
+        )
+    console.print(table)
+    console.print(f"runs per setting: {args.runs}; jax {jax.__version__}; devices {jax.devices()}")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    args = tyro.cli(BenchArgs, args=argv)
+    if not args.bench:
+        raise SystemExit("nothing to do: pass --bench (python -m actjax.policy --config NAME --bench)")
+    if args.runs < 1:
+        raise SystemExit("--runs must be >= 1")
+    bench(args)
+
+
+if __name__ == "__main__":
+    main()

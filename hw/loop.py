@@ -1,0 +1,500 @@
+"""The 50 Hz control thread: read -> policy -> safety filter -> write, paced on absolute deadlines.
+
+Each tick k starts at t0 + k * period (time.perf_counter), never after a fixed sleep, so work time
+does not accumulate into the period. A tick that overruns its slot counts as a missed deadline
+and the schedule skips the slots already passed (it never bursts to catch up).
+
+Failure handling: a comm failure or stale sample skips the tick without writing (the servos hold
+their last goal); `max_read_failures` in a row stop the loop. A status packet with the Alert bit
+(e.g. an overload shutdown) stops it at once. Stopping (normal end, Ctrl-C, exception, fault):
+stop commanding, park slowly in the sleep pose when the bus is healthy (else hold), torque off
+every servo, and return a `LoopReport` saying what happened. The servos' Bus Watchdog is armed
+after torque-on, so they stop on their own if this process dies without any of that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from hw.arms import ArmConfig
+from hw.bus import ArmState, BusError, DynamixelBus, ReadError, StaleSample
+
+# -- policies ----------------------------------------------------------------------------------
+
+
+class TickPolicy(Protocol):
+    """What the loop calls every tick: observation dict (real units) -> 7 joint targets (rad)."""
+
+    def reset(self) -> None: ...
+
+    def __call__(self, obs: dict) -> np.ndarray: ...
+
+
+class HoldPolicy:
+    """Targets the first observed position: a state-only policy for benches and tests."""
+
+    def __init__(self) -> None:
+        self.q = None
+
+    def reset(self) -> None:
+        self.q = None
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        if self.q is None:
+            self.q = np.array(obs["qpos"], dtype=np.float64)
+        return self.q
+
+
+def _batch(obs: dict):
+    out = {}
+    for k, v in obs.items():
+        out[k] = {c: np.asarray(im)[None] for c, im in v.items()} if isinstance(v, dict) else \
+            np.asarray(v, dtype=np.float32)[None]
+    return out
+
+
+class ControllerPolicy:
+    """The actjax runtime in the loop: a jitted `ctrl.step(params, carry, obs)` (temporal
+    ensembling or chunk execution, as the checkpoint's runtime config says), batch of one."""
+
+    def __init__(self, policy):
+        import jax
+
+        self.policy = policy
+        self.ctrl = policy.controller()
+        self._step = jax.jit(self.ctrl.step)
+        self.carry = None
+        self.reset()
+
+    def reset(self) -> None:
+        self.carry = self.ctrl.init(1)
+
+    def warmup(self, obs: dict, n: int = 3) -> float:
+        """Compile and run a few steps before torque-on; returns the compile+first-call seconds."""
+        t = time.perf_counter()
+        self(obs)
+        first = time.perf_counter() - t
+        for _ in range(n - 1):
+            self(obs)
+        self.reset()
+        return first
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        self.carry, action = self._step(self.policy.params, self.carry, _batch(obs))
+        return np.asarray(action, dtype=np.float64).reshape(-1, 7)[0]
+
+
+class ThreadedChunkPolicy:
+    """Chunk execution with inference on its own thread, for a model slower than a tick.
+
+    The loop never waits on the model: it executes the newest chunk at the offset of the tick it
+    was computed for (chunk[k - k_obs]); a new inference on the current observation is started as
+    soon as the previous one finished and `refresh_every` ticks of the chunk have been used.
+    Past the chunk's end it holds the last action.
+    """
+
+    def __init__(self, infer_chunk: Callable[[dict], np.ndarray], refresh_every: int = 1):
+        self.infer_chunk = infer_chunk
+        self.refresh_every = max(1, refresh_every)
+        self._lock = threading.Lock()
+        self._request = threading.Event()
+        self._stop = threading.Event()
+        self._pending = None
+        self._busy = False
+        self._thread = threading.Thread(target=self._work, daemon=True, name="chunk-inference")
+        self._thread.start()
+        self.reset()
+
+    def reset(self) -> None:
+        with self._lock:
+            self.k = 0
+            self.chunk = None
+            self.k_chunk = 0
+            self.latencies_ms: list[float] = []
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._request.wait(0.1):
+                continue
+            self._request.clear()
+            with self._lock:
+                obs, k_obs = self._pending
+            t = time.perf_counter()
+            chunk = np.asarray(self.infer_chunk(_batch(obs)), dtype=np.float64).reshape(-1, 7)
+            with self._lock:
+                self.latencies_ms.append((time.perf_counter() - t) * 1e3)
+                if self.chunk is None or k_obs >= self.k_chunk:
+                    self.chunk, self.k_chunk = chunk, k_obs
+                self._busy = False
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        if self.chunk is None and not self._busy:  # first tick: compute synchronously
+            chunk = np.asarray(self.infer_chunk(_batch(obs)), dtype=np.float64).reshape(-1, 7)
+            with self._lock:
+                self.chunk, self.k_chunk = chunk, self.k
+        with self._lock:
+            if not self._busy and self.k - self.k_chunk >= self.refresh_every - 1:
+                self._pending = (obs, self.k + 1)  # its chunk starts at the next tick
+                self._busy = True
+                self._request.set()
+            i = min(self.k - self.k_chunk, len(self.chunk) - 1)
+            action = self.chunk[i]
+            self.k += 1
+        return action
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1)
+
+
+# -- safety ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SafetyCounts:
+    nonfinite: int = 0
+    limit: int = 0
+    step: int = 0
+    gripper_current: int = 0
+
+
+class SafetyFilter:
+    """Joint limits, the per-tick step clamp relative to the present position, and a gripper
+    squeeze limit: while the gripper sits at its current cap, its goal may lead the present
+    position by at most `squeeze_margin` in the squeezing direction (in current-based position
+    mode the firmware caps the current; this keeps the position error from winding up so that
+    releasing the grasp does not first have to unwind it). Non-finite targets hold position."""
+
+    def __init__(self, arm: ArmConfig, squeeze_margin: float = 0.05, cap_fraction: float = 0.9):
+        self.arm = arm
+        self.lower, self.upper, self.max_step = arm.lower, arm.upper, arm.max_step
+        self.cap_a = None if arm.gripper_goal_current is None else arm.gripper_goal_current * 2.69e-3
+        self.squeeze_margin = squeeze_margin
+        self.cap_fraction = cap_fraction
+        self.counts = SafetyCounts()
+
+    def __call__(self, target: np.ndarray, state: ArmState) -> np.ndarray:
+        target = np.asarray(target, dtype=np.float64)
+        present = state.qpos
+        if target.shape != (7,) or not np.all(np.isfinite(target)):
+            self.counts.nonfinite += 1
+            return present.copy()
+        g = np.clip(target, self.lower, self.upper)
+        self.counts.limit += int(np.any(g != target))
+        stepped = np.clip(g, present - self.max_step, present + self.max_step)
+        self.counts.step += int(np.any(stepped != g))
+        g = stepped
+        if self.cap_a is not None and np.isfinite(state.current[6]):
+            i = state.current[6]
+            if abs(i) >= self.cap_fraction * self.cap_a and np.sign(g[6] - present[6]) == np.sign(i):
+                lead = np.clip(g[6] - present[6], -self.squeeze_margin, self.squeeze_margin)
+                if lead != g[6] - present[6]:
+                    self.counts.gripper_current += 1
+                g[6] = present[6] + lead
+        return np.clip(g, self.lower, self.upper)
+
+
+# -- timing ------------------------------------------------------------------------------------
+
+
+def wait_until(deadline: float, spin_s: float = 0.0005) -> None:
+    """Sleep to just before an absolute perf_counter deadline, then spin the last bit (Linux
+    sleep overshoots by ~50-100 us, more under load)."""
+    while True:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0:
+            return
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+
+
+@dataclasses.dataclass
+class LoopStats:
+    period_s: float
+    starts: list[float] = dataclasses.field(default_factory=list)
+    lateness_ms: list[float] = dataclasses.field(default_factory=list)  # tick start - its deadline
+    read_ms: list[float] = dataclasses.field(default_factory=list)
+    policy_ms: list[float] = dataclasses.field(default_factory=list)
+    work_ms: list[float] = dataclasses.field(default_factory=list)  # read..write of the tick
+    missed_deadlines: int = 0  # ticks that overran their slot
+    skipped_slots: int = 0  # slots dropped to re-align with the schedule
+    read_failures: int = 0
+    stale_samples: int = 0
+    writes: int = 0
+
+    def summary(self) -> dict:
+        s = np.asarray(self.starts)
+        periods = np.diff(s) * 1e3 if len(s) > 1 else np.zeros(0)
+        err = np.abs(periods - self.period_s * 1e3)
+
+        def pct(x, q):
+            return float(np.percentile(x, q)) if len(x) else float("nan")
+
+        return {
+            "ticks": len(s),
+            "achieved_hz": float((len(s) - 1) / (s[-1] - s[0])) if len(s) > 1 else float("nan"),
+            "period_ms_mean": float(periods.mean()) if len(periods) else float("nan"),
+            "period_err_ms_p50": pct(err, 50), "period_err_ms_p99": pct(err, 99),
+            "period_err_ms_max": float(err.max()) if len(err) else float("nan"),
+            "lateness_ms_p99": pct(self.lateness_ms, 99),
+            "read_ms_p50": pct(self.read_ms, 50), "read_ms_p99": pct(self.read_ms, 99),
+            "policy_ms_p50": pct(self.policy_ms, 50), "policy_ms_p99": pct(self.policy_ms, 99),
+            "work_ms_p99": pct(self.work_ms, 99),
+            "missed_deadlines": self.missed_deadlines, "skipped_slots": self.skipped_slots,
+            "read_failures": self.read_failures, "stale_samples": self.stale_samples, "writes": self.writes,
+        }
+
+
+# -- the loop ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TickRecord:
+    k: int
+    t: float
+    state: ArmState
+    obs: dict
+    target: np.ndarray  # what the policy / leader asked for
+    goal: np.ndarray  # what was written (after the safety filter)
+
+
+@dataclasses.dataclass
+class LoopReport:
+    reason: str  # completed | stopped | interrupted | hardware_error | read_failures | exception
+    message: str
+    stats: dict
+    safety: dict
+    hardware_errors: dict[int, int]
+    parked: bool
+    torque_off_failed: list[int]
+
+    @property
+    def ok(self) -> bool:
+        return self.reason in ("completed", "stopped", "interrupted")
+
+    def describe(self) -> str:
+        s = self.stats
+        lines = [f"loop ended: {self.reason}: {self.message}",
+                 f"  {s.get('ticks', 0)} ticks at {s.get('achieved_hz', float('nan')):.2f} Hz; period error p50/p99/max "
+                 f"{s.get('period_err_ms_p50', float('nan')):.2f}/{s.get('period_err_ms_p99', float('nan')):.2f}/"
+                 f"{s.get('period_err_ms_max', float('nan')):.2f} ms; missed deadlines {s.get('missed_deadlines', 0)}; "
+                 f"read failures {s.get('read_failures', 0)}, stale {s.get('stale_samples', 0)}",
+                 f"  safety clamps: {self.safety}",
+                 f"  parked: {self.parked}; torque off: "
+                 + ("all servos" if not self.torque_off_failed else f"FAILED for {self.torque_off_failed}")]
+        if self.hardware_errors:
+            lines.append(f"  hardware error status: { {k: hex(v) for k, v in self.hardware_errors.items()} }")
+        return "\n".join(lines)
+
+
+class LoopFault(Exception):
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+ObservationHook = Callable[[ArmState], dict]
+
+
+class ControlLoop:
+    """Runs on the calling thread (`run`) or its own (`run_threaded`, with Ctrl-C handled)."""
+
+    def __init__(self, follower: DynamixelBus, policy: TickPolicy | Callable[[dict], np.ndarray], *,
+                 hz: float = 50.0, sources: tuple = (), on_tick: Callable[[TickRecord], None] | None = None,
+                 max_read_failures: int = 5, watchdog_20ms: int = 10, park: bool = True,
+                 park_speed: float = 0.5, park_timeout_s: float = 8.0, torque_on: bool = True):
+        self.bus = follower
+        self.policy = policy
+        self.period = 1.0 / hz
+        self.sources = tuple(sources)
+        self.on_tick = on_tick
+        self.max_read_failures = max_read_failures
+        self.watchdog_20ms = watchdog_20ms
+        self.park = park
+        self.park_speed = park_speed
+        self.park_timeout_s = park_timeout_s
+        self.torque_on = torque_on
+        self.safety = SafetyFilter(follower.arm)
+        self.stats = LoopStats(self.period)
+        self.stop_event = threading.Event()
+
+    def observation(self, state: ArmState) -> dict:
+        obs = {"qpos": state.qpos.astype(np.float32), "effort": state.effort.astype(np.float32)}
+        for src in self.sources:
+            obs.update(src.read())
+        return obs
+
+    def _read(self, failures: int) -> tuple[ArmState | None, int]:
+        try:
+            state = self.bus.read_state()
+        except StaleSample:
+            self.stats.stale_samples += 1
+            failures += 1
+            state = None
+        except ReadError:
+            self.stats.read_failures += 1
+            failures += 1
+            state = None
+        if state is None and failures >= self.max_read_failures:
+            raise LoopFault("read_failures", f"{failures} reads in a row failed or were stale; last: "
+                            f"{self._last_read_problem()}")
+        if state is not None:
+            failures = 0
+            if state.alert_ids:
+                raise LoopFault("hardware_error", f"servos {state.alert_ids} report a hardware error (Alert bit)")
+        return state, failures
+
+    def _last_read_problem(self) -> str:
+        try:
+            self.bus.read_state()
+            return "recovered"
+        except BusError as e:
+            return str(e)
+
+    def run(self, duration_s: float | None = None, max_ticks: int | None = None) -> LoopReport:
+        reason, message = "completed", "duration reached"
+        started = False
+        try:
+            if self.torque_on:
+                self.bus.reset_freshness()
+                self.bus.torque_on(self.watchdog_20ms)
+            started = True
+            if hasattr(self.policy, "reset"):
+                self.policy.reset()
+            self._ticks(duration_s, max_ticks)
+            if self.stop_event.is_set():
+                reason, message = getattr(self, "_stop_reason", ("stopped", "stop requested"))
+        except LoopFault as f:
+            reason, message = f.reason, str(f)
+        except KeyboardInterrupt:
+            reason, message = "interrupted", "Ctrl-C"
+        except Exception as e:  # anything else: still make the arm safe, then report
+            reason, message = "exception", f"{type(e).__name__}: {e}"
+        return self._shutdown(reason, message, started)
+
+    def _ticks(self, duration_s: float | None, max_ticks: int | None) -> None:
+        t0 = time.perf_counter() + self.period
+        end = None if duration_s is None else t0 + duration_s
+        k, slot, failures = 0, 0, 0
+        while not self.stop_event.is_set():
+            deadline = t0 + slot * self.period
+            if (end is not None and deadline >= end) or (max_ticks is not None and k >= max_ticks):
+                return
+            wait_until(deadline)
+            start = time.perf_counter()
+            self.stats.starts.append(start)
+            self.stats.lateness_ms.append((start - deadline) * 1e3)
+            state, failures = self._read(failures)
+            if state is not None:
+                self.stats.read_ms.append(state.read_ms)
+                obs = self.observation(state)
+                tp = time.perf_counter()
+                target = self.policy(obs)
+                self.stats.policy_ms.append((time.perf_counter() - tp) * 1e3)
+                goal = self.safety(target, state)
+                self.bus.write_goal(goal, state.ticks)
+                self.stats.writes += 1
+                if self.on_tick is not None:
+                    self.on_tick(TickRecord(k, start, state, obs, np.asarray(target), goal))
+            done = time.perf_counter()
+            self.stats.work_ms.append((done - start) * 1e3)
+            k += 1
+            slot += 1
+            next_deadline = t0 + slot * self.period
+            if done > next_deadline:
+                self.stats.missed_deadlines += 1
+                # start the next tick now; drop only the slots that passed entirely
+                behind = int((done - next_deadline) // self.period)
+                slot += behind
+                self.stats.skipped_slots += behind
+
+    def request_stop(self, reason: str = "stopped", message: str = "stop requested") -> None:
+        self._stop_reason = (reason, message)
+        self.stop_event.set()
+
+    # -- stopping ----------------------------------------------------------------------------
+
+    def _park(self) -> bool:
+        """Step towards the sleep pose at `park_speed` rad/s on the normal schedule; True when
+        reached. The gripper keeps its position."""
+        arm = self.bus.arm
+        step = self.park_speed * self.period
+        t_end = time.perf_counter() + self.park_timeout_s
+        deadline = time.perf_counter()
+        failures = 0
+        while time.perf_counter() < t_end:
+            deadline += self.period
+            wait_until(deadline)
+            try:
+                state = self.bus.read_state()
+                failures = 0
+            except BusError:
+                failures += 1
+                if failures >= self.max_read_failures:
+                    return False
+                continue
+            if state.alert_ids:
+                return False
+            target = np.array([*arm.sleep_pose, state.qpos[6]])
+            delta = np.clip(target - state.qpos, -step, step)
+            if np.all(np.abs(target - state.qpos) < 0.02):
+                return True
+            goal = np.clip(state.qpos + delta, self.safety.lower, self.safety.upper)
+            self.bus.write_goal(goal, state.ticks)
+        return False
+
+    def _hold(self) -> None:
+        """Goal := present, if the bus still answers (otherwise the last goal stays)."""
+        try:
+            state = self.bus.read_state()
+        except BusError:
+            return
+        self.bus.write_goal(state.qpos, state.ticks)
+
+    def _shutdown(self, reason: str, message: str, started: bool) -> LoopReport:
+        parked = False
+        hw_errors: dict[int, int] = {}
+        failed: list[int] = []
+        try:
+            if started and self.torque_on:
+                if reason == "hardware_error":
+                    hw_errors = self.bus.hardware_errors()
+                    self._hold()
+                elif reason == "read_failures" or not self.park:
+                    self._hold()
+                else:
+                    self.bus.reset_freshness()
+                    parked = self._park()
+                    if not parked:
+                        self._hold()
+        except (BusError, OSError) as e:
+            message += f"; while stopping: {e}"
+        except KeyboardInterrupt:
+            message += "; park interrupted by a second Ctrl-C"
+        finally:
+            try:
+                failed = self.bus.torque_off_all() if self.torque_on or started else []
+            except Exception as e:  # the port itself is gone
+                failed = list(self.bus.ids)
+                message += f"; torque off failed: {e}"
+        return LoopReport(reason, message, self.stats.summary(), dataclasses.asdict(self.safety.counts),
+                          hw_errors, parked, failed)
+
+    def run_threaded(self, duration_s: float | None = None, max_ticks: int | None = None) -> LoopReport:
+        """The loop on its own thread; this (main) thread turns Ctrl-C into a clean stop."""
+        box: dict = {}
+        thread = threading.Thread(target=lambda: box.setdefault("r", self.run(duration_s, max_ticks)),
+                                  name="control-50hz")
+        thread.start()
+        while thread.is_alive():
+            try:
+                thread.join(timeout=0.1)
+            except KeyboardInterrupt:
+                self.request_stop("interrupted", "Ctrl-C")
+        return box["r"]

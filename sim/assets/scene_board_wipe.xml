@@ -1,0 +1,29 @@
+<!-- board_wipe scene: the follower holds an eraser (tool_eraser.xml) over a whiteboard.
+     The board face rides on a stiff vertical spring, so the normal force is k * deflection, read
+     from the state (sim/tasks/board_wipe.py). Its base is a mocap body: the planar pose and the
+     hidden height offset are set per episode in mjx.Data, one compiled model for all of them.
+     Only the eraser (contype 8) collides with the board face (conaffinity 8): one box-box pair. -->
+<mujoco model="board_wipe">
+  <include file="vx300s.xml"/>
+  <visual><global offwidth="640" offheight="480"/><quality shadowsize="0" offsamples="0"/></visual>
+  <worldbody>
+    <light pos="0.3 -0.5 1.5" dir="0 0.3 -1" directional="true" castshadow="false"/>
+    <geom name="table" type="plane" size="1 1 0.05" rgba="0.55 0.45 0.35 1" contype="1" conaffinity="0"/>
+    <camera name="front" pos="1.0 0 0.6" xyaxes="0 1 0 -0.5 0 0.85"/>
+    <camera name="top" pos="0.35 0 1.0" xyaxes="0 -1 0 1 0 0"/>
+    <!-- mocap z = the undeformed height of the board face -->
+    <body name="board_base" mocap="true" pos="0.36 0 0.02">
+      <geom name="board_frame" type="box" pos="0 0 -0.014" size="0.16 0.12 0.006" rgba="0.3 0.3 0.32 1"
+            contype="0" conaffinity="0"/>
+      <body name="board" gravcomp="1">
+        <joint name="board_z" type="slide" axis="0 0 1" range="-0.012 0.002" stiffness="10000" damping="100"/>
+        <inertial pos="0 0 -0.003" mass="0.5" diaginertia="2e-3 2e-3 4e-3"/>
+        <geom name="board_face" type="box" pos="0 0 -0.003" size="0.15 0.11 0.003" rgba="0.97 0.97 0.97 1"
+              contype="0" conaffinity="8" condim="3" friction="0.2 0.005 0.0001"/>
+        <!-- the marker stroke to wipe: along the board's x axis, visual only -->
+        <geom name="mark" type="box" pos="0 0 0.0001" size="0.06 0.015 0.0001" rgba="0.1 0.2 0.8 1"
+              contype="0" conaffinity="0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>

@@ -1,0 +1,417 @@
+"""Success statistics and figures for batched evaluations.
+
+A `Rollouts` record holds what one evaluation (one checkpoint on one task) produced, per episode:
+the hidden mode, one boolean per success metric and optionally the end-effector force trace.
+This module turns a list of them into
+
+* rows of success rate with a Wilson 95 % interval and n, per task, variant and hidden mode
+  (`summarize`), printed as a rich table and written as JSON / CSV / a PNG bar chart;
+* the paper-style markdown table, every cell "rate [lo, hi] (n)" (`markdown_table`);
+* the Foam Stop figure: Fₓ of the end-effector wrench proxy over the episode, averaged per variant
+  and height mode, against the demonstrations' mean, plus the final-second equilibrium error
+  (`foam_force_figure`, `equilibrium_errors`).
+
+It needs numpy, rich and matplotlib only (no jax, no mujoco), so reports can be rebuilt anywhere
+from the saved `rollouts-*.npz` files.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+Z_95 = 1.959963984540054  # two-sided 95 % normal quantile
+ALL_MODES = "all"
+# Final-second window for the Foam Stop equilibrium error (the tasks run at 50 Hz).
+FOAM_FPS = 50
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (stays inside [0, 1], sane at 0/n and n/n)."""
+    if n <= 0:
+        raise ValueError(f"wilson_interval needs n > 0 trials, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n]; got {successes} of {n}")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+    # Clip float round-off only; the exact interval is inside [0, 1].
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass
+class Rollouts:
+    """Per-episode outcome of one evaluation: one checkpoint (task, variant, training seed)."""
+
+    task: str
+    variant: str
+    modes: np.ndarray  # (N,) hidden mode label per episode (str), e.g. "soft" or "h6cm"
+    success: dict[str, np.ndarray]  # metric -> (N,) bool; always has "success"
+    force_x: np.ndarray | None = None  # (N, T) end-effector Fₓ proxy per control step, N
+    train_seed: int | None = None
+    eval_seed: int | None = None
+    extra: dict[str, str | int | float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.modes = np.asarray(self.modes).astype(str)
+        self.success = {k: np.asarray(v, dtype=bool) for k, v in self.success.items()}
+        if "success" not in self.success:
+            raise ValueError(f"Rollouts for {self.task}/{self.variant} has no 'success' metric; "
+                             f"got {sorted(self.success)}")
+        n = len(self.modes)
+        for k, v in self.success.items():
+            if v.shape != (n,):
+                raise ValueError(f"success metric {k!r} has shape {v.shape}, expected ({n},) "
+                                 "(one value per episode)")
+        if self.force_x is not None:
+            self.force_x = np.asarray(self.force_x, dtype=np.float32)
+            if self.force_x.ndim != 2 or self.force_x.shape[0] != n:
+                raise ValueError(f"force_x has shape {self.force_x.shape}, expected ({n}, T)")
+
+    @property
+    def n(self) -> int:
+        return len(self.modes)
+
+    def save(self, path: str | Path) -> Path:
+        """Write as .npz (arrays) with the scalar fields as a JSON string; no pickle."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"task": self.task, "variant": self.variant, "train_seed": self.train_seed,
+                "eval_seed": self.eval_seed, "extra": self.extra,
+                "metrics": sorted(self.success)}
+        arrays = {"modes": self.modes, **{f"success__{k}": v for k, v in self.success.items()}}
+        if self.force_x is not None:
+            arrays["force_x"] = self.force_x
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Rollouts:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            return cls(task=meta["task"], variant=meta["variant"], modes=z["modes"],
+                       success={k: z[f"success__{k}"] for k in meta["metrics"]},
+                       force_x=z["force_x"] if "force_x" in z.files else None,
+                       train_seed=meta["train_seed"], eval_seed=meta["eval_seed"],
+                       extra=meta["extra"])
+
+
+@dataclass(frozen=True)
+class Row:
+    task: str
+    variant: str
+    mode: str
+    metric: str
+    k: int
+    n: int
+    rate: float
+    lo: float
+    hi: float
+
+    def cell(self) -> str:
+        """Paper-style cell: rate [lo, hi] (n), as percentages."""
+        return f"{100 * self.rate:.0f}% [{100 * self.lo:.0f}, {100 * self.hi:.0f}] ({self.n})"
+
+
+def _mode_order(modes: Iterable[str]) -> list[str]:
+    return sorted({str(m) for m in modes})
+
+
+def summarize(rollouts: Sequence[Rollouts]) -> list[Row]:
+    """Success rows per (task, variant, mode, metric); episodes of several training seeds of the same
+    (task, variant) are pooled. A mode "all" row pools every mode."""
+    pooled: dict[tuple[str, str], list[Rollouts]] = {}
+    for r in rollouts:
+        pooled.setdefault((r.task, r.variant), []).append(r)
+    rows = []
+    for (task, variant), rs in pooled.items():
+        metrics = sorted(set.intersection(*(set(r.success) for r in rs)),
+                         key=lambda m: (m != "success", m))
+        modes = np.concatenate([r.modes for r in rs])
+        mode_list = _mode_order(modes)
+        for metric in metrics:
+            ok = np.concatenate([r.success[metric] for r in rs])
+            groups = [(m, modes == m) for m in mode_list]
+            if len(mode_list) > 1:
+                groups.append((ALL_MODES, np.ones_like(ok)))
+            for mode, sel in groups:
+                n = int(sel.sum())
+                k = int(ok[sel].sum())
+                lo, hi = wilson_interval(k, n)
+                rows.append(Row(task, variant, mode, metric, k, n, k / n, lo, hi))
+    return rows
+
+
+def rows_to_json(rows: Sequence[Row], path: str | Path, **extra) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"interval": "Wilson score, 95 %", "rows": [r.__dict__ for r in rows], **extra}
+    path.write_text(json.dumps(data, indent=2))
+    return path
+
+
+def rows_to_csv(rows: Sequence[Row], path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = list(Row.__dataclass_fields__)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=names)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r.__dict__)
+    return path
+
+
+def rich_table(rows: Sequence[Row], title: str = "Success rate (Wilson 95 % interval)"):
+    from rich.table import Table
+
+    table = Table(title=title)
+    for col, just in [("task", "left"), ("variant", "left"), ("mode", "left"), ("metric", "left"),
+                      ("k/n", "right"), ("rate", "right"), ("95 % CI", "right")]:
+        table.add_column(col, justify=just)
+    for r in rows:
+        table.add_row(r.task, r.variant, r.mode, r.metric, f"{r.k}/{r.n}", f"{100 * r.rate:.1f}%",
+                      f"[{100 * r.lo:.1f}, {100 * r.hi:.1f}]")
+    return table
+
+
+def print_table(rows: Sequence[Row], title: str | None = None) -> None:
+    from rich.console import Console
+
+    Console().print(rich_table(rows, **({"title": title} if title else {})))
+
+
+def markdown_table(rows: Sequence[Row], metric: str = "success") -> str:
+    """Paper-style table: one row per variant, one column per (task, mode [, metric]).
+
+    For tasks with extra metrics (plug insertion's 1-attempt and ≤2-attempt success) each metric
+    gets its own column; `metric` picks the one used where a task has only "success".
+    """
+    variants = list(dict.fromkeys(r.variant for r in rows))
+    columns: list[tuple[str, str, str]] = []
+    for r in rows:
+        col = (r.task, r.mode, r.metric)
+        if col not in columns and (r.metric == metric or r.task == "plug_insert"):
+            columns.append(col)
+    cells = {(r.variant, r.task, r.mode, r.metric): r.cell() for r in rows}
+
+    def head(task, mode, m):
+        label = task if mode == ALL_MODES or len({c[1] for c in columns if c[0] == task}) == 1 \
+            else f"{task} {mode}"
+        if mode == ALL_MODES and len({c[1] for c in columns if c[0] == task}) > 1:
+            label = f"{task} (all)"
+        return label if m == metric else f"{label} {m}"
+
+    lines = ["| variant | " + " | ".join(head(*c) for c in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for v in variants:
+        lines.append(f"| {v} | " + " | ".join(cells.get((v, *c), "—") for c in columns) + " |")
+    lines.append("")
+    lines.append("Cells: success rate [Wilson 95 % interval] (number of evaluation episodes).")
+    return "\n".join(lines)
+
+
+def bar_chart(rows: Sequence[Row], path: str | Path, metric: str = "success") -> Path:
+    """Grouped bars: one group per (task, mode), one bar per variant, Wilson error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in rows if r.metric == metric]
+    if not rows:
+        raise ValueError(f"no rows with metric {metric!r} to plot")
+    groups = list(dict.fromkeys((r.task, r.mode) for r in rows))
+    variants = list(dict.fromkeys(r.variant for r in rows))
+    by = {(r.task, r.mode, r.variant): r for r in rows}
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(groups) * max(1, len(variants)) * 0.5), 4))
+    x = np.arange(len(groups))
+    for i, v in enumerate(variants):
+        rs = [by.get((t, m, v)) for t, m in groups]
+        rate = np.array([r.rate if r else np.nan for r in rs]) * 100
+        lo = np.array([r.rate - r.lo if r else 0 for r in rs]) * 100
+        hi = np.array([r.hi - r.rate if r else 0 for r in rs]) * 100
+        ax.bar(x + (i - (len(variants) - 1) / 2) * width, rate, width, yerr=[lo, hi], capsize=3,
+               label=v)
+    ax.set_xticks(x, [f"{t}\n{m}" for t, m in groups], fontsize=8)
+    ax.set_ylabel(f"{metric} rate [%]")
+    ax.set_ylim(0, 105)
+    ax.set_title("Success rate, Wilson 95 % intervals")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------------------ Foam Stop force
+def _ragged_mean(traces: Sequence[np.ndarray], length: int | None = None) -> np.ndarray:
+    """Mean over episodes of different lengths, aligned at the start (NaN-padded)."""
+    length = length or max(len(t) for t in traces)
+    buf = np.full((len(traces), length), np.nan, np.float64)
+    for i, t in enumerate(traces):
+        t = np.asarray(t)[:length]
+        buf[i, : len(t)] = t
+    with np.errstate(invalid="ignore"):
+        return np.nanmean(buf, axis=0)
+
+
+def final_second_mean(trace: np.ndarray, fps: int = FOAM_FPS) -> float:
+    trace = np.asarray(trace)
+    return float(np.mean(trace[-fps:]))
+
+
+@dataclass(frozen=True)
+class EquilibriumRow:
+    variant: str
+    mode: str
+    n: int
+    policy_fx: float  # mean final-second Fₓ over the policy's episodes, N
+    demo_fx: float  # mean final-second Fₓ over the demonstrations of that mode, N
+    abs_error: float
+
+
+def equilibrium_errors(rollouts: Sequence[Rollouts], demo_fx: Mapping[str, Sequence[np.ndarray]],
+                       fps: int = FOAM_FPS) -> list[EquilibriumRow]:
+    """Final-second equilibrium error |policy − demo| of the mean Fₓ per variant and height mode.
+
+    `demo_fx` maps mode -> the demonstrations' Fₓ traces (any lengths); each trace's own last
+    second is averaged, so demonstrations of different lengths count alike."""
+    out = []
+    by_variant: dict[str, list[Rollouts]] = {}
+    for r in rollouts:
+        if r.force_x is None:
+            raise ValueError(f"{r.task}/{r.variant} rollouts carry no force_x trace; evaluate with "
+                             "sim.eval (it records Fₓ for foam_stop)")
+        by_variant.setdefault(r.variant, []).append(r)
+    for variant, rs in by_variant.items():
+        modes = np.concatenate([r.modes for r in rs])
+        fx = np.concatenate([r.force_x for r in rs])
+        for mode in _mode_order(modes):
+            if mode not in demo_fx or not len(demo_fx[mode]):
+                raise ValueError(f"no demonstrations of mode {mode!r} to compare with; "
+                                 f"demo modes: {sorted(demo_fx)}")
+            pol = float(np.mean([final_second_mean(t, fps) for t in fx[modes == mode]]))
+            dem = float(np.mean([final_second_mean(t, fps) for t in demo_fx[mode]]))
+            out.append(EquilibriumRow(variant, mode, int((modes == mode).sum()), pol, dem,
+                                      abs(pol - dem)))
+    return out
+
+
+def equilibrium_table(rows: Sequence[EquilibriumRow]):
+    from rich.table import Table
+
+    t = Table(title="Foam Stop: final-second Fₓ equilibrium (end-effector frame, N)")
+    for c in ["variant", "height mode", "n", "policy Fₓ", "demo Fₓ", "|error|"]:
+        t.add_column(c, justify="left" if c in ("variant", "height mode") else "right")
+    for r in rows:
+        t.add_row(r.variant, r.mode, str(r.n), f"{r.policy_fx:.2f}", f"{r.demo_fx:.2f}",
+                  f"{r.abs_error:.2f}")
+    return t
+
+
+def equilibrium_markdown(rows: Sequence[EquilibriumRow]) -> str:
+    lines = ["| variant | height mode | n | policy Fₓ [N] | demo Fₓ [N] | abs. error [N] |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r.variant} | {r.mode} | {r.n} | {r.policy_fx:.2f} | {r.demo_fx:.2f} | "
+              f"{r.abs_error:.2f} |" for r in rows]
+    return "\n".join(lines)
+
+
+def foam_force_figure(rollouts: Sequence[Rollouts], demo_fx: Mapping[str, Sequence[np.ndarray]],
+                      path: str | Path, fps: int = FOAM_FPS) -> Path:
+    """The paper's Foam Stop figure: mean Fₓ over the episode per variant, one panel per height
+    mode, with the demonstrations' mean (dashed black) and the final second shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = _mode_order(np.concatenate([r.modes for r in rollouts]))
+    fig, axes = plt.subplots(1, len(modes), figsize=(4.2 * len(modes), 3.4), squeeze=False,
+                             sharey=True)
+    variants = list(dict.fromkeys(r.variant for r in rollouts))
+    for ax, mode in zip(axes[0], modes, strict=True):
+        for v in variants:
+            rs = [r for r in rollouts if r.variant == v]
+            fx = np.concatenate([r.force_x[r.modes == mode] for r in rs])
+            if not len(fx):
+                continue
+            t = np.arange(fx.shape[1]) / fps
+            ax.plot(t, fx.mean(0), label=f"{v} (n={len(fx)})")
+        if mode in demo_fx and len(demo_fx[mode]):
+            d = _ragged_mean(demo_fx[mode])
+            ax.plot(np.arange(len(d)) / fps, d, "k--", lw=2, label=f"demos (n={len(demo_fx[mode])})")
+        t_end = max(r.force_x.shape[1] for r in rollouts) / fps
+        ax.axvspan(t_end - 1.0, t_end, color="0.9", zorder=0)
+        ax.set_title(f"height mode {mode}")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("end-effector $F_x$ proxy [N]")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle("Foam Stop: force equilibrium (shaded: final second)")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(rollouts: Sequence[Rollouts], out_dir: str | Path, *,
+                 demo_fx: Mapping[str, Sequence[np.ndarray]] | None = None,
+                 print_tables: bool = True, **json_extra) -> dict[str, Path]:
+    """Everything for a list of evaluations into `out_dir`: success.{json,csv,png}, results.md and,
+    when Foam Stop rollouts and demonstrations are given, foam_force.png + equilibrium rows."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(rollouts)
+    files = {"json": out / "success.json", "csv": out / "success.csv",
+             "png": out / "success.png", "md": out / "results.md"}
+    md = ["# Evaluation results", "", markdown_table(rows)]
+    eq_rows: list[EquilibriumRow] = []
+    foam = [r for r in rollouts if r.task == "foam_stop" and r.force_x is not None]
+    if foam and demo_fx:
+        eq_rows = equilibrium_errors(foam, demo_fx)
+        files["foam_png"] = foam_force_figure(foam, demo_fx, out / "foam_force.png")
+        md += ["", "## Foam Stop: final-second Fₓ equilibrium", "", equilibrium_markdown(eq_rows),
+               "", "![Foam Stop force](foam_force.png)"]
+    md += ["", "![Success rates](success.png)", ""]
+    rows_to_json(rows, files["json"], equilibrium=[r.__dict__ for r in eq_rows], **json_extra)
+    rows_to_csv(rows, files["csv"])
+    bar_chart(rows, files["png"])
+    files["md"].write_text("\n".join(md))
+    if print_tables:
+        from rich.console import Console
+
+        console = Console()
+        console.print(rich_table(rows))
+        if eq_rows:
+            console.print(equilibrium_table(eq_rows))
+    return files
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """python -m sim.report ROLLOUTS.npz... --out DIR: rebuild the report from saved rollouts."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m sim.report", description=main.__doc__)
+    p.add_argument("rollouts", nargs="+", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    write_report([Rollouts.load(f) for f in args.rollouts], args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,239 @@
+"""Shared pieces of every MJX contact task (playground form).
+
+`State(data, obs, reward, done, metrics, info)`; `task.reset(rng) -> State`,
+`task.step(state, action) -> State` with `action` the 7 absolute joint targets (the leader arm) at
+the control rate. One control step runs `n_substeps` physics steps, each preceded by one update of
+the Dynamixel servo law (sim/servo.py) and by the task's external force law (`applied_force`).
+
+A task subclasses `ContactTask` and fills in the hooks:
+  scene, env_state_dim, mode_names, mode_key   class attributes
+  default_config()                              a frozen dataclass extending TaskConfig
+  reset_task(rng, data) -> (data, info)         place the object (mocap), draw the hidden mode
+  env_state(data, info) -> (E,)                 only what a camera could give (planar pose ...)
+  update_task(data, info) -> info               running quantities after each control step
+  task_metrics(data, info) -> dict              must contain "success" (bool) for the episode so far
+  applied_force(data, info) -> (nv,)            optional custom force law (default none)
+
+Observations (docs/ARCHITECTURE.md): "qpos", "qvel", "effort" (7 each, the follower as its
+servos report it: quantised encoder / velocity, current-like torque in N*m) and "env_state".
+Cameras: `TaskConfig.camera_names` is the place for them; rendering is not implemented yet, so a
+non-empty tuple is refused at construction (add it in `ContactTask.images`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+from mujoco import mjx
+
+from sim import robot as robot_lib
+from sim import servo as servo_lib
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    ctrl_dt: float = 0.02  # 50 Hz, as the ALOHA teleop / policy loop
+    sim_dt: float = 0.004  # physics (and servo firmware) step
+    episode_seconds: float = 6.0
+    solver_iterations: int = 4  # capped: under vmap the solver runs until the slowest world converges
+    ls_iterations: int = 8
+    servo: servo_lib.ServoConfig = servo_lib.ServoConfig()
+    start_tcp: tuple[float, float, float] = (0.25, 0.0, 0.20)  # leader start, tool pointing down
+    start_tcp_noise: float = 0.01  # m, uniform per axis
+    camera_names: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(
+                f"ctrl_dt ({self.ctrl_dt}) must be a whole multiple of sim_dt ({self.sim_dt})")
+
+
+class ContactTask:
+    """Base class: builds the model once, then `reset`/`step` are pure and jit/vmap-able."""
+
+    scene: ClassVar[str] = "scene_table.xml"
+    tool_xml: ClassVar[str | None] = None
+    env_state_dim: ClassVar[int] = 3
+    mode_key: ClassVar[str] = "mode"  # info key of the hidden mode (int), label name in datasets
+    mode_names: ClassVar[tuple[str, ...]] = ("none",)
+    config_class: ClassVar[type] = TaskConfig
+
+    def __init__(self, config: TaskConfig | None = None):
+        self.config = self.default_config() if config is None else config
+        if not isinstance(self.config, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, "
+                            f"got {type(self.config).__name__}")
+        if self.config.camera_names:
+            raise NotImplementedError(
+                f"camera rendering is not implemented in sim yet (asked for {self.config.camera_names});"
+                " use camera_names=() and env_state, or add rendering in ContactTask.images")
+        cfg = self.config
+        self.mj_model = self.build_model()
+        self.mj_model.opt.timestep = cfg.sim_dt
+        self.mj_model.opt.iterations = cfg.solver_iterations
+        self.mj_model.opt.ls_iterations = cfg.ls_iterations
+        self.robot = robot_lib.Robot.from_model(self.mj_model)
+        self.kinematics = robot_lib.Kinematics.from_model(self.mj_model)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.n_substeps = int(round(cfg.ctrl_dt / cfg.sim_dt))
+        self.episode_steps = int(round(cfg.episode_seconds / cfg.ctrl_dt))
+
+    # ------------------------------------------------------------------ hooks
+    @classmethod
+    def default_config(cls) -> TaskConfig:
+        return cls.config_class()
+
+    def build_model(self) -> mujoco.MjModel:
+        return robot_lib.load_model(self.scene, self.tool_xml)
+
+    def reset_task(self, rng, data: mjx.Data) -> tuple[mjx.Data, dict]:
+        return data, {self.mode_key: jnp.int32(0)}
+
+    def env_state(self, data: mjx.Data, info: dict) -> jax.Array:
+        return jnp.zeros((self.env_state_dim,), jnp.float32)
+
+    def update_task(self, data: mjx.Data, info: dict) -> dict:
+        return info
+
+    def task_metrics(self, data: mjx.Data, info: dict) -> dict[str, jax.Array]:
+        return {"success": jnp.bool_(False)}
+
+    def applied_force(self, data: mjx.Data, info: dict) -> jax.Array:
+        return data.qfrc_applied
+
+    def images(self, data: mjx.Data) -> dict[str, jax.Array]:
+        return {}
+
+    # ------------------------------------------------------------- helpers
+    def tcp_pos(self, data: mjx.Data) -> jax.Array:
+        return data.site_xpos[self.robot.tcp_site]
+
+    def start_command(self, rng) -> jax.Array:
+        """The leader's first command: the start TCP (with noise), tool down, gripper closed."""
+        cfg = self.config
+        p = jnp.asarray(cfg.start_tcp) + jax.random.uniform(
+            rng, (3,), minval=-cfg.start_tcp_noise, maxval=cfg.start_tcp_noise)
+        q6 = self.kinematics.ik_tool_down(p)
+        return jnp.concatenate([q6, jnp.array([robot_lib.GRIPPER_CLOSED])]).astype(jnp.float32)
+
+    def _observe(self, data: mjx.Data, info: dict, rng) -> dict[str, jax.Array]:
+        scfg = self.config.servo
+        obs = {
+            "qpos": servo_lib.quantize_position(scfg, self.robot.qpos(data)).astype(jnp.float32),
+            "qvel": servo_lib.quantize_velocity(scfg, self.robot.qvel(data)).astype(jnp.float32),
+            "effort": servo_lib.effort_reading(scfg, info["servo"].torque, rng).astype(jnp.float32),
+            "env_state": self.env_state(data, info).astype(jnp.float32),
+        }
+        obs.update(self.images(data))
+        return obs
+
+    # ---------------------------------------------------------------- API
+    def reset(self, rng) -> State:
+        r_cmd, r_task, r_obs, r_next = jax.random.split(rng, 4)
+        goal = self.start_command(r_cmd)
+        m, rb = self.mjx_model, self.robot
+        data = mjx.make_data(m)
+        data = data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, goal))
+        data, info = self.reset_task(r_task, data)
+        # start in static equilibrium: the follower hangs below its goal by gravity / kp
+        data = mjx.forward(m, data)
+        kp = jnp.asarray(self.config.servo.kp)
+        gravity = data.qfrc_bias[rb.dof_adr]
+        q_follow = goal - gravity / kp
+        data = mjx.forward(m, data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, q_follow)))
+        servo = servo_lib.init_state(goal).replace(torque=gravity.astype(jnp.float32))
+        info = {**info, "rng": r_next, "step": jnp.int32(0), "servo": servo,
+                "start_cmd": goal, "prev_tcp": self.tcp_pos(data)}
+        info = self.update_task(data, info)
+        obs = self._observe(data, info, r_obs)
+        metrics = self._metrics(data, info)
+        return State(data=data, obs=obs, reward=jnp.float32(0.0), done=jnp.bool_(False),
+                     metrics=metrics, info=info)
+
+    def step(self, state: State, action) -> State:
+        cfg, rb, m = self.config, self.robot, self.mjx_model
+        info = dict(state.info)
+        rng, r_obs = jax.random.split(info["rng"])
+        action = jnp.clip(jnp.asarray(action, jnp.float32), rb.jnt_range[:, 0], rb.jnt_range[:, 1])
+        goal, servo = servo_lib.command(cfg.servo, info["servo"], action)
+
+        def substep(carry, _):
+            data, servo = carry
+            tau, servo = servo_lib.torque(cfg.servo, servo, goal, rb.qpos(data), cfg.sim_dt)
+            data = data.replace(ctrl=data.ctrl.at[rb.actuator_ids].set(tau),
+                                qfrc_applied=self.applied_force(data, info))
+            return (mjx.step(m, data), servo), None
+
+        (data, servo), _ = jax.lax.scan(substep, (state.data, servo), None, length=self.n_substeps)
+        info.update(rng=rng, step=info["step"] + 1, servo=servo)
+        info = self.update_task(data, info)
+        info["prev_tcp"] = self.tcp_pos(data)
+        obs = self._observe(data, info, r_obs)
+        metrics = self._metrics(data, info)
+        done = (info["step"] >= self.episode_steps) | metrics["nan"]
+        return State(data=data, obs=obs, reward=metrics["success"].astype(jnp.float32),
+                     done=done, metrics=metrics, info=info)
+
+    def _metrics(self, data, info) -> dict[str, jax.Array]:
+        metrics = dict(self.task_metrics(data, info))
+        metrics["nan"] = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        metrics["success"] = metrics["success"] & ~metrics["nan"]
+        return metrics
+
+    def tcp_speed(self, data: mjx.Data, info: dict) -> jax.Array:
+        """TCP speed over the last control step [m/s] (call in update_task, before prev_tcp moves)."""
+        return jnp.linalg.norm(self.tcp_pos(data) - info["prev_tcp"]) / self.config.ctrl_dt
+
+    def mode_of(self, info: dict) -> jax.Array:
+        return info[self.mode_key]
+
+
+def uniform_planar_pose(rng, center, half_range, yaw_range):
+    """Object planar pose (x, y, yaw) drawn uniformly in a box around `center`."""
+    r_xy, r_yaw = jax.random.split(rng)
+    xy = jnp.asarray(center, jnp.float32) + jax.random.uniform(
+        r_xy, (2,), minval=-1.0, maxval=1.0) * jnp.asarray(half_range, jnp.float32)
+    yaw = jax.random.uniform(r_yaw, (), minval=-yaw_range, maxval=yaw_range)
+    return xy, yaw
+
+
+def yaw_quat(yaw):
+    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)])
+
+
+def mocap_index(m: mujoco.MjModel, body: str) -> int:
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+    if bid < 0 or m.body_mocapid[bid] < 0:
+        raise KeyError(f"body {body!r} is not a mocap body of the scene")
+    return int(m.body_mocapid[bid])
+
+
+def joint_qpos_adr(m: mujoco.MjModel, joint: str) -> int:
+    jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
+    if jid < 0:
+        raise KeyError(f"joint {joint!r} not in the scene")
+    return int(m.jnt_qposadr[jid])
+
+
+def joint_dof_adr(m: mujoco.MjModel, joint: str) -> int:
+    jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
+    if jid < 0:
+        raise KeyError(f"joint {joint!r} not in the scene")
+    return int(m.jnt_dofadr[jid])
+

@@ -1,0 +1,161 @@
+"""Scripted teleoperator: the leader-arm trajectory a human would produce, as a pure JAX policy.
+
+`teleop = make_teleop(task)`; `ts = teleop.init(rng, state.obs, state.info["start_cmd"])`;
+`cmd, ts = teleop.step(obs, ts)` (jit/vmap/scan-able). The operator moves a Cartesian TCP target
+(waypoints at speeds and reaction delays drawn per episode); the leader joints are its tool-down IK.
+It sees only what a person watching the follower sees: the follower's pose (forward kinematics of
+the observed qpos, velocity over a short window) and the object's planar pose (env_state). It never
+reads effort and never writes the follower: the follower tracks the leader through its servos, so
+any lag under contact, and the effort cue, come from the physics.
+
+Task scripts live next to their task (e.g. `sim/tasks/foam_stop.py`), subclass `ScriptedTeleop`,
+implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...) and register with
+`@register("<task name>")`. Helpers: `follower_tcp`, `follower_velocity`, `watch_descent`, `enter`,
+`move_toward`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from sim.tasks.base import ContactTask
+
+WINDOW = 8  # control ticks (160 ms) over which the operator judges the follower's speed
+
+
+@struct.dataclass
+class TeleopState:
+    tcp: jax.Array  # (3,) Cartesian target of the leader's TCP
+    gripper: jax.Array  # () leader gripper, follower units [rad]
+    phase: jax.Array  # () int32, meaning per task
+    tick: jax.Array  # () int32, control ticks since init
+    phase_tick: jax.Array  # () int32, tick at which the phase began
+    follower_hist: jax.Array  # (WINDOW, 3) follower TCP positions, oldest first
+    armed: jax.Array  # () bool: the follower has been seen moving with the leader
+    notice_tick: jax.Array  # () int32, tick at which a stall was first seen, -1 if none
+    anchor: jax.Array  # (3,) a remembered position (e.g. where contact was noticed)
+    params: dict[str, jax.Array]  # per-episode draws (speeds, delays, depths)
+
+
+@dataclasses.dataclass(frozen=True)
+class TeleopConfig:
+    """Ranges of the per-episode draws (uniform) common to the task scripts."""
+
+    move_speed: tuple[float, float] = (0.10, 0.14)  # m/s, free-space transfer
+    descend_speed: tuple[float, float] = (0.02, 0.035)  # m/s, approaching contact
+    reaction_s: tuple[float, float] = (0.06, 0.2)  # s after the stall is visible
+    stall_ratio: float = 0.35  # follower speed / leader speed below which it "stalls"
+    arm_ratio: float = 0.7  # ... above which it is "moving with the leader"
+    approach_clearance: float = 0.035  # m above the highest possible object top
+
+
+def move_toward(cur, goal, max_step):
+    """Step `cur` straight toward `goal` by at most `max_step` (same units)."""
+    d = goal - cur
+    n = jnp.linalg.norm(d)
+    return cur + d * jnp.minimum(1.0, max_step / jnp.maximum(n, 1e-9))
+
+
+def draw(rng, lo_hi):
+    lo, hi = lo_hi
+    return jax.random.uniform(rng, (), minval=lo, maxval=hi)
+
+
+class ScriptedTeleop:
+    config_class = TeleopConfig
+
+    def __init__(self, task: ContactTask, config: TeleopConfig | None = None):
+        self.task = task
+        self.kin = task.kinematics
+        self.dt = task.config.ctrl_dt
+        self.config = self.config_class() if config is None else config
+
+    # hooks --------------------------------------------------------------
+    def draw_params(self, rng) -> dict[str, jax.Array]:
+        c = self.config
+        r = jax.random.split(rng, 3)
+        return {"move_speed": draw(r[0], c.move_speed),
+                "descend_speed": draw(r[1], c.descend_speed),
+                "reaction_ticks": jnp.round(draw(r[2], c.reaction_s) / self.dt).astype(jnp.int32)}
+
+    def plan(self, obs, ts: TeleopState) -> TeleopState:
+        raise NotImplementedError(f"{type(self).__name__} must implement plan(obs, ts)")
+
+    # framework ----------------------------------------------------------
+    def follower_tcp(self, obs) -> jax.Array:
+        return self.kin.fk(obs["qpos"])[0]
+
+    def follower_velocity(self, ts: TeleopState) -> jax.Array:
+        """Follower TCP velocity over the window [m/s] (what an onlooker can judge)."""
+        return (ts.follower_hist[-1] - ts.follower_hist[0]) / ((WINDOW - 1) * self.dt)
+
+    def init(self, rng, obs, start_cmd) -> TeleopState:
+        tcp0 = self.kin.fk(start_cmd)[0]
+        f = self.follower_tcp(obs)
+        return TeleopState(tcp=tcp0.astype(jnp.float32), gripper=jnp.float32(start_cmd[6]),
+                           phase=jnp.int32(0), tick=jnp.int32(0), phase_tick=jnp.int32(0),
+                           follower_hist=jnp.broadcast_to(f, (WINDOW, 3)).astype(jnp.float32),
+                           armed=jnp.bool_(False), notice_tick=jnp.int32(-1),
+                           anchor=f.astype(jnp.float32), params=self.draw_params(rng))
+
+    def step(self, obs, ts: TeleopState) -> tuple[jax.Array, TeleopState]:
+        f = self.follower_tcp(obs)
+        hist = jnp.concatenate([ts.follower_hist[1:], f[None].astype(jnp.float32)])
+        ts = ts.replace(follower_hist=hist)
+        ts = self.plan(obs, ts)
+        ts = ts.replace(tick=ts.tick + 1)
+        return self.command(ts), ts
+
+    def command(self, ts: TeleopState) -> jax.Array:
+        q6 = self.kin.ik_tool_down(ts.tcp)
+        return jnp.concatenate([q6, ts.gripper[None]]).astype(jnp.float32)
+
+    def enter(self, ts: TeleopState, cond, phase: int) -> TeleopState:
+        """Switch to `phase` where `cond` holds (jnp.where, no Python branching)."""
+        return ts.replace(phase=jnp.where(cond, phase, ts.phase),
+                          phase_tick=jnp.where(cond, ts.tick, ts.phase_tick))
+
+    def watch_descent(self, ts: TeleopState, leader_speed) -> tuple[TeleopState, jax.Array]:
+        """Track whether the follower keeps up with a descending leader. Returns the state (arming,
+        first stall tick) and whether the operator reacts now (stall seen + reaction time passed)."""
+        c = self.config
+        down = -self.follower_velocity(ts)[2]
+        armed = ts.armed | (down > c.arm_ratio * leader_speed)
+        stall = armed & (down < c.stall_ratio * leader_speed)
+        notice = jnp.where((ts.notice_tick < 0) & stall, ts.tick, ts.notice_tick)
+        react = (notice >= 0) & (ts.tick - notice >= ts.params["reaction_ticks"])
+        return ts.replace(armed=armed, notice_tick=notice), react
+
+    def reset_watch(self, ts: TeleopState, cond) -> TeleopState:
+        return ts.replace(armed=jnp.where(cond, False, ts.armed),
+                          notice_tick=jnp.where(cond, -1, ts.notice_tick))
+
+
+TELEOPS: dict[str, type[ScriptedTeleop]] = {}
+
+
+def register(name: str):
+    def deco(cls):
+        TELEOPS[name] = cls
+        return cls
+    return deco
+
+
+def make_teleop(task: ContactTask, name: str | None = None, **overrides) -> ScriptedTeleop:
+    """The scripted teleoperator of a task (looked up by the task's registry name)."""
+    from sim.tasks import TASKS  # importing the task modules registers their scripts
+
+    if name is None:
+        names = [n for n, cls in TASKS.items() if type(task) is cls]
+        if not names:
+            raise KeyError(f"{type(task).__name__} is not in sim.tasks.TASKS; pass name=")
+        name = names[0]
+    if name not in TELEOPS:
+        raise KeyError(f"no scripted teleoperator for task {name!r}; have {sorted(TELEOPS)}")
+    cls = TELEOPS[name]
+    cfg = dataclasses.replace(cls.config_class(), **overrides)
+    return cls(task, cfg)

@@ -1,0 +1,121 @@
+"""sim.report: Wilson intervals, success rows, tables and figures (no jax, no MJX: fast)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from sim.report import (
+    Rollouts,
+    equilibrium_errors,
+    markdown_table,
+    summarize,
+    wilson_interval,
+    write_report,
+)
+
+
+def test_wilson_known_values():
+    lo, hi = wilson_interval(8, 10)
+    assert (round(lo, 3), round(hi, 3)) == (0.490, 0.943)
+    # 0/n and n/n stay inside [0, 1] with a non-zero width (unlike the Wald interval)
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and 0.15 < hi < 0.18  # 0.161
+    lo, hi = wilson_interval(20, 20)
+    assert hi == 1.0 and 0.82 < lo < 0.85
+    # 50/100 is symmetric around one half
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.4038, abs=1e-4)
+
+
+def test_wilson_rejects_bad_counts():
+    with pytest.raises(ValueError, match="n > 0"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match=r"\[0, n\]"):
+        wilson_interval(11, 10)
+
+
+def _bottle(variant, k_soft, k_stiff, n=10, seed=None):
+    modes = np.array(["soft"] * n + ["stiff"] * n)
+    ok = np.zeros(2 * n, bool)
+    ok[:k_soft] = True
+    ok[n:n + k_stiff] = True
+    return Rollouts("bottle_press", variant, modes, {"success": ok}, train_seed=seed)
+
+
+def test_summarize_per_mode_and_pooled_over_seeds():
+    rows = summarize([_bottle("act", 8, 2, seed=0), _bottle("act", 6, 4, seed=1),
+                      _bottle("act_o_tau", 10, 10)])
+    by = {(r.variant, r.mode): r for r in rows}
+    r = by[("act", "soft")]
+    assert (r.k, r.n) == (14, 20) and r.rate == pytest.approx(0.7)
+    assert (by[("act", "stiff")].k, by[("act", "all")].k, by[("act", "all")].n) == (6, 20, 40)
+    assert by[("act_o_tau", "all")].rate == 1.0
+    assert by[("act", "soft")].lo < 0.7 < by[("act", "soft")].hi
+
+
+def test_plug_attempt_metrics_and_markdown_cells():
+    n = 10
+    one = np.arange(n) < 4
+    two = np.arange(n) < 7
+    plug = Rollouts("plug_insert", "act_tau", np.array(["tilted"] * n),
+                    {"success": two, "success_1attempt": one, "success_2attempt": two})
+    md = markdown_table(summarize([plug, _bottle("act_tau", 8, 2)]))
+    assert "plug_insert success_1attempt" in md and "plug_insert success_2attempt" in md
+    assert "80% [49, 94] (10)" in md  # the soft-bottle cell
+    assert "40% [17, 69] (10)" in md  # 1-attempt plug
+    header = md.splitlines()[0]
+    assert "bottle_press soft" in header and "bottle_press (all)" in header
+
+
+def test_rollouts_validate_and_round_trip(tmp_path):
+    with pytest.raises(ValueError, match="no 'success'"):
+        Rollouts("foam_stop", "act", np.array(["a"]), {"ok": np.array([True])})
+    with pytest.raises(ValueError, match="one value per episode"):
+        Rollouts("foam_stop", "act", np.array(["a", "b"]), {"success": np.array([True])})
+    r = Rollouts("foam_stop", "act", np.array(["h4", "h6"]), {"success": np.array([True, False])},
+                 force_x=np.ones((2, 5)), train_seed=3, eval_seed=7, extra={"ckpt": "runs/x"})
+    back = Rollouts.load(r.save(tmp_path / "r.npz"))
+    assert back.task == "foam_stop" and back.train_seed == 3 and back.extra == {"ckpt": "runs/x"}
+    np.testing.assert_array_equal(back.success["success"], [True, False])
+    np.testing.assert_array_equal(back.modes, ["h4", "h6"])
+    np.testing.assert_array_equal(back.force_x, np.ones((2, 5)))
+
+
+def _foam(variant, level, T=150):
+    modes = np.array(["h4", "h6", "h8"] * 4)
+    # Fₓ ramps from 0 to `level` (scaled by the height) and then holds
+    ramp = np.clip(np.arange(T) / 50, 0, 1)
+    scale = np.array([{"h4": 1.0, "h6": 2.0, "h8": 3.0}[m] for m in modes])
+    fx = level * scale[:, None] * ramp[None]
+    return Rollouts("foam_stop", variant, modes, {"success": np.ones(len(modes), bool)}, force_x=fx)
+
+
+def test_equilibrium_error_and_full_report(tmp_path):
+    # demos of different lengths; their own final second holds 2.0 * scale
+    demo = {m: [np.full(120, 2.0 * s), np.full(170, 2.0 * s)]
+            for m, s in [("h4", 1.0), ("h6", 2.0), ("h8", 3.0)]}
+    rolls = [_foam("act", 1.5), _foam("act_o_tau", 2.0)]
+    eq = {(e.variant, e.mode): e for e in equilibrium_errors(rolls, demo)}
+    assert eq[("act", "h6")].abs_error == pytest.approx(1.0)  # |1.5*2 - 2*2|
+    assert eq[("act_o_tau", "h8")].abs_error == pytest.approx(0.0, abs=1e-6)
+    assert eq[("act", "h4")].n == 4
+
+    files = write_report(rolls + [_bottle("act", 8, 2)], tmp_path, demo_fx=demo,
+                         print_tables=False)
+    for key in ("json", "csv", "png", "md", "foam_png"):
+        assert files[key].exists() and files[key].stat().st_size > 0
+    assert files["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads(files["json"].read_text())
+    assert len(data["equilibrium"]) == 6 and data["interval"].startswith("Wilson")
+    with files["csv"].open() as f:
+        rows = list(csv.DictReader(f))
+    soft = [r for r in rows if r["task"] == "bottle_press" and r["mode"] == "soft"][0]
+    assert (soft["k"], soft["n"]) == ("8", "10")
+    assert "Foam Stop" in files["md"].read_text()
+
+
+def test_equilibrium_needs_demos_of_every_mode():
+    with pytest.raises(ValueError, match="no demonstrations of mode 'h8'"):
+        equilibrium_errors([_foam("act", 1.0)], {"h4": [np.ones(60)], "h6": [np.ones(60)]})
