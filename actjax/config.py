@@ -563,3 +563,6 @@ register(
         runtime=RuntimeConfig(temporal_ensemble=True, ensemble_k=0.01),
     )
 )
+
+# State-only configs of the simulated tasks (foam_stop_act_o_tau, ...), kept in their own module.
+from actjax import configs_sim as _configs_sim  # noqa: E402,F401

@@ -432,7 +432,9 @@ def _lerobot_norm_modes(cfg: Mapping, features: Mapping) -> dict[str, str]:
     return {k: by_key.get(k, "identity").upper() for k in features}
 
 
-def _read_lerobot_stats(folder: Path, tensors: Mapping[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+def _read_lerobot_stats(
+    folder: Path, tensors: Mapping[str, np.ndarray], features: Mapping
+) -> dict[str, dict[str, np.ndarray]]:
     """feature -> {stat: array}: processor files (LeRobot >= 0.4) or in-model buffers (older)."""
     from safetensors.numpy import load_file
 
@@ -450,10 +452,13 @@ def _read_lerobot_stats(folder: Path, tensors: Mapping[str, np.ndarray]) -> dict
                 stats.setdefault(key, {})[stat] = np.asarray(v, np.float32)
     if stats:
         return stats
-    for name, v in tensors.items():  # e.g. normalize_inputs.buffer_observation_state.mean
-        m = re.fullmatch(r"(?:normalize_inputs|normalize_targets|unnormalize_outputs)\.buffer_(.+)\.(\w+)", name)
-        if m:
-            stats.setdefault(m.group(1), {})[m.group(2)] = np.asarray(v, np.float32)
+    # Older policies keep Normalize modules inside: normalize_inputs.buffer_observation_state.mean
+    for key in features:
+        buf = "buffer_" + key.replace(".", "_")
+        for module in _LEROBOT_NORM_PREFIXES:
+            for name, v in tensors.items():
+                if name.startswith(f"{module}{buf}."):
+                    stats.setdefault(key, {})[name.rsplit(".", 1)[1]] = np.asarray(v, np.float32)
     return stats
 
 
@@ -630,7 +635,7 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     )
     config = _make_config(name or f"lerobot_{folder.name}", variant, fields, train, runtime)
 
-    raw_stats = _read_lerobot_stats(folder, tensors)
+    raw_stats = _read_lerobot_stats(folder, tensors, features)
     for k in cams:
         _check_image_stats(k, modes[k], raw_stats.get(k))
     stats = {}
@@ -642,3 +647,165 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     norm = NormStats(stats, std_floor=1e-8)
     params = _build_params(canon, config.model, notes)
     return Converted(config, params, norm, f"LeRobot {folder}", notes)
+
+
+# ----------------------------------------------------------------------------------------------
+# Original ACT (tonyzhaozh/act): policy_best.ckpt (a torch state_dict) + dataset stats
+
+
+def read_original_stats(path: str | Path):
+    """NormStats from the original's stats as JSON or .npz (qpos_mean/std, action_mean/std)."""
+    from actjax.normalize import NormStats
+
+    path = Path(path)
+    if path.suffix == ".pkl":
+        raise ConversionError(f"{path} is a pickle; " + ORIGINAL_STATS_HINT)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such stats file: {path}")
+    if path.suffix == ".json":
+        raw = json.loads(path.read_text())
+    elif path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as f:
+            raw = {k: f[k] for k in f.files}
+    else:
+        raise ConversionError(f"{path}: stats must be .json or .npz; " + ORIGINAL_STATS_HINT)
+    need = ("qpos_mean", "qpos_std", "action_mean", "action_std")
+    if missing := [k for k in need if k not in raw]:
+        raise ConversionError(f"{path} lacks {missing} (has {sorted(raw)}); " + ORIGINAL_STATS_HINT)
+    arr = {k: np.asarray(raw[k], np.float32).reshape(-1) for k in need}
+    # The original already clipped std to >= 1e-2 (and normalises by it): same floor here.
+    return NormStats({"qpos": (arr["qpos_mean"], arr["qpos_std"]),
+                      "action": (arr["action_mean"], arr["action_std"])})
+
+
+def from_original(
+    ckpt: str | Path,
+    stats: str | Path,
+    *,
+    camera_names: tuple[str, ...],
+    image_size: tuple[int, int] = (480, 640),
+    n_heads: int = 8,
+    name: str | None = None,
+    variant: str = "act",
+) -> Converted:
+    """Convert the original ACT's policy state_dict. The file holds no camera names, image size
+    or head count, so they come from the arguments (the original's defaults: 8 heads, 480x640)."""
+    from actjax.config import TrainConfig
+
+    canon = canonical_from_original(read_tensors(ckpt))
+    notes: list[str] = []
+    fields = infer_model_fields(canon)
+    if "backbone.conv1.weight" not in canon:
+        raise ConversionError(f"{ckpt}: no ResNet18 backbone (backbones.0.0.body.*) in this checkpoint")
+    if not camera_names:
+        raise ConversionError(
+            "the original ACT checkpoint does not record its cameras: pass --camera-names in the "
+            "order of the training config's camera_names (e.g. top, or cam_high,cam_low,...)"
+        )
+    fields.update(
+        n_heads=n_heads,
+        camera_names=tuple(camera_names),
+        image_size=tuple(image_size),
+        # The original feeds only the first decoder layer (normed) to the head; keep all layers.
+        decoder_output="first",
+    )
+    if fields["n_decoder_layers"] > 1:
+        notes.append(f"decoder_output='first': layers 2..{fields['n_decoder_layers']} are kept but, "
+                     "as in the original, do not affect the output")
+    norm = read_original_stats(stats)
+    config = _make_config(name or f"original_{Path(ckpt).stem}", variant, fields, TrainConfig(lr=1e-5))
+    norm.check(config.model)
+    params = _build_params(canon, config.model, notes)
+    return Converted(config, params, norm, f"original ACT {ckpt}", notes)
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing the run folder, CLI
+
+SOURCE_FILE = "converted_from.json"
+
+
+def save_converted(converted: Converted, out_dir: str | Path) -> Path:
+    """Write `converted` as a run folder (step 0) that Policy.load / load_for_inference read."""
+    from actjax import checkpoint
+
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists and is not empty; choose a new output folder")
+    out.mkdir(parents=True, exist_ok=True)
+    manager = checkpoint.make_manager(out, keep=1)
+    try:
+        checkpoint.save(
+            manager, 0,
+            params=converted.params,
+            # No optimizer state: a converted policy starts fine-tuning with a fresh optimizer.
+            train_state={"step": np.asarray(0, np.int64)},
+            assets=checkpoint.make_assets(converted.config, converted.norm_stats),
+        )
+    finally:
+        manager.close()
+    (out / SOURCE_FILE).write_text(json.dumps({"source": converted.source, "notes": converted.notes}, indent=2))
+    return out
+
+
+def _csv(s: str) -> tuple[str, ...]:
+    return tuple(x for x in (p.strip() for p in s.split(",")) if x)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m actjax.convert", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="source", required=True)
+    lr = sub.add_parser("lerobot", help="a LeRobot ACTPolicy folder (config.json + model.safetensors)")
+    lr.add_argument("path", type=Path, help="checkpoint folder (or its model.safetensors)")
+    lr.add_argument("out", type=Path, help="new actjax run folder")
+    og = sub.add_parser("original", help="an original-ACT policy state_dict (policy_best.ckpt)")
+    og.add_argument("ckpt", type=Path, help=".ckpt/.pth (needs torch) or .safetensors")
+    og.add_argument("out", type=Path, help="new actjax run folder")
+    og.add_argument("--stats", type=Path, required=True,
+                    help="dataset_stats as .json/.npz (convert the .pkl once, see --help-stats)")
+    og.add_argument("--camera-names", type=_csv, required=True, help="comma-separated, training order")
+    og.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    og.add_argument("--n-heads", type=int, default=8, help="the original's --nheads (default 8)")
+    for q in (lr, og):
+        q.add_argument("--name", default=None, help="config name stored in the checkpoint")
+        q.add_argument("--variant", default="act", choices=("act", "act_o"),
+                       help="act: targets are leader joints; act_o: future follower joints")
+    bb = sub.add_parser("backbone", help="torchvision resnet18 .pth -> .safetensors (needs torch)")
+    bb.add_argument("src", type=Path)
+    bb.add_argument("out", type=Path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    try:
+        if args.source == "backbone":
+            from safetensors.numpy import save_file
+
+            sd = {k: v for k, v in read_tensors(args.src).items() if not k.endswith("num_batches_tracked")}
+            torchvision_to_trunk(sd)  # validates it is a resnet18
+            save_file(sd, str(args.out))
+            print(f"wrote {args.out} ({len(sd)} tensors); set model.backbone_weights={str(args.out)!r}")
+            return
+        if args.source == "lerobot":
+            conv = from_lerobot(args.path, name=args.name, variant=args.variant)
+        else:
+            conv = from_original(args.ckpt, args.stats, camera_names=args.camera_names,
+                                 image_size=tuple(args.image_size), n_heads=args.n_heads,
+                                 name=args.name, variant=args.variant)
+        out = save_converted(conv, args.out)
+    except (ConversionError, FileNotFoundError, FileExistsError, ImportError) as e:
+        raise SystemExit(f"actjax.convert: {e}") from None
+    m = conv.config.model
+    print(f"converted {conv.source} -> {out}")
+    print(f"  config {conv.config.name!r}: hidden {m.hidden_dim}, heads {m.n_heads}, chunk {m.chunk}, "
+          f"layers enc {m.n_encoder_layers} / dec {m.n_decoder_layers} ({m.decoder_output}) / "
+          f"vae {m.n_vae_encoder_layers}, joints {m.joint_dim}, actions {m.action_dim}, "
+          f"env_state {m.env_state_dim}, cameras {list(m.camera_names)} at {m.image_size}")
+    for note in conv.notes:
+        print(f"  note: {note}")
+    print(f"  load with: Policy.load({str(out)!r})")
+
+
+if __name__ == "__main__":
+    main()

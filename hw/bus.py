@@ -96,13 +96,14 @@ class ArmState:
 class DynamixelBus:
     def __init__(self, port_name: str, arm: ArmConfig, baud: int = 1_000_000, *,
                  sysfs_root: str | os.PathLike = "/sys", max_latency_ms: int = 1,
-                 max_sample_age_ms: float = 25.0):
+                 max_sample_age_ms: float = 30.0, poll_timeout_s: float | None = 0.002):
         self.port_name = port_name
         self.arm = arm
         self.baud = baud
         self.sysfs_root = sysfs_root
         self.max_latency_ms = max_latency_ms
         self.max_sample_age_ms = max_sample_age_ms
+        self.poll_timeout_s = poll_timeout_s
         self.port = None
         self.ph = sdk.PacketHandler(2.0)
         self.ids = list(arm.ids)
@@ -135,6 +136,12 @@ class DynamixelBus:
                            "Is your user in the dialout group?") from e
         if not opened or not self.port.setBaudRate(self.baud):
             raise BusError(f"cannot set {self.baud} baud on {self.port_name}")
+        if self.poll_timeout_s:
+            # The SDK polls a non-blocking port (timeout=0) in a spin loop, a full core per
+            # transaction. With a short read timeout each poll blocks in select() until the bytes
+            # it asks for (the rest of the packet) arrive, so it returns as soon as they do; the
+            # SDK's own packet timeout still applies, late by at most this much.
+            self.port.ser.timeout = self.poll_timeout_s
         return self
 
     def close(self) -> None:
@@ -185,11 +192,13 @@ class DynamixelBus:
         """Every configured servo answers with the expected model number, else a clear error."""
         missing, wrong = [], []
         for s in self.arm.servos:
-            model = None
-            for _ in range(3):
+            model, result = None, sdk.COMM_RX_TIMEOUT
+            t_end = time.perf_counter() + 1.0  # a servo still booting gets a second to answer
+            while time.perf_counter() < t_end:
                 model, result, _ = self.ph.ping(self.port, s.id)
                 if result == sdk.COMM_SUCCESS:
                     break
+                time.sleep(0.02)
             if result != sdk.COMM_SUCCESS:
                 missing.append(f"{s.id} ({s.name})")
             elif model != s.model.number:

@@ -68,7 +68,8 @@ class ControllerPolicy:
 
         self.policy = policy
         self.ctrl = policy.controller()
-        self._step = jax.jit(self.ctrl.step)
+        # jitted with the carry donated when the runtime offers it
+        self._step = self.ctrl.jitted() if hasattr(self.ctrl, "jitted") else jax.jit(self.ctrl.step)
         self.carry = None
         self.reset()
 
@@ -308,7 +309,7 @@ class ControlLoop:
     def __init__(self, follower: DynamixelBus, policy: TickPolicy | Callable[[dict], np.ndarray], *,
                  hz: float = 50.0, sources: tuple = (), on_tick: Callable[[TickRecord], None] | None = None,
                  max_read_failures: int = 5, watchdog_20ms: int = 10, park: bool = True,
-                 park_speed: float = 0.5, park_timeout_s: float = 8.0, torque_on: bool = True):
+                 park_speed: float = 0.5, park_timeout_s: float = 8.0):
         self.bus = follower
         self.policy = policy
         self.period = 1.0 / hz
@@ -319,7 +320,7 @@ class ControlLoop:
         self.park = park
         self.park_speed = park_speed
         self.park_timeout_s = park_timeout_s
-        self.torque_on = torque_on
+        self._armed = False  # torque is on and this loop owns the arm
         self.safety = SafetyFilter(follower.arm)
         self.stats = LoopStats(self.period)
         self.stop_event = threading.Event()
@@ -330,41 +331,44 @@ class ControlLoop:
             obs.update(src.read())
         return obs
 
+    def _count_failure(self, e: BusError, failures: int) -> int:
+        if isinstance(e, StaleSample):
+            self.stats.stale_samples += 1
+        else:
+            self.stats.read_failures += 1
+        failures += 1
+        if failures >= self.max_read_failures:
+            raise LoopFault("read_failures", f"{failures} reads in a row failed or were stale; last: {e}")
+        return failures
+
     def _read(self, failures: int) -> tuple[ArmState | None, int]:
         try:
             state = self.bus.read_state()
-        except StaleSample:
-            self.stats.stale_samples += 1
-            failures += 1
-            state = None
-        except ReadError:
-            self.stats.read_failures += 1
-            failures += 1
-            state = None
-        if state is None and failures >= self.max_read_failures:
-            raise LoopFault("read_failures", f"{failures} reads in a row failed or were stale; last: "
-                            f"{self._last_read_problem()}")
-        if state is not None:
-            failures = 0
-            if state.alert_ids:
-                raise LoopFault("hardware_error", f"servos {state.alert_ids} report a hardware error (Alert bit)")
-        return state, failures
+        except (StaleSample, ReadError) as e:
+            return None, self._count_failure(e, failures)
+        if state.alert_ids:
+            raise LoopFault("hardware_error", f"servos {state.alert_ids} report a hardware error (Alert bit)")
+        return state, 0
 
-    def _last_read_problem(self) -> str:
-        try:
-            self.bus.read_state()
-            return "recovered"
-        except BusError as e:
-            return str(e)
+    def arm(self) -> None:
+        """Torque on (goal = present first) and the Bus Watchdog, unless already armed."""
+        if not self._armed:
+            self.bus.reset_freshness()
+            self._armed = True  # set first: a torque-on that fails half way still gets torqued off
+            self.bus.torque_on(self.watchdog_20ms)
 
-    def run(self, duration_s: float | None = None, max_ticks: int | None = None) -> LoopReport:
+    def run(self, duration_s: float | None = None, max_ticks: int | None = None,
+            keep_torque: bool = False) -> LoopReport:
+        """Torque on (unless already on), run, stop. `keep_torque=True` leaves the arm holding
+        after a normal end (between episodes); any fault, Ctrl-C or exception still parks or
+        holds and torques off."""
+        self.stop_event.clear()
         reason, message = "completed", "duration reached"
         started = False
         try:
-            if self.torque_on:
-                self.bus.reset_freshness()
-                self.bus.torque_on(self.watchdog_20ms)
+            self.arm()
             started = True
+            self.stats = LoopStats(self.period)
             if hasattr(self.policy, "reset"):
                 self.policy.reset()
             self._ticks(duration_s, max_ticks)
@@ -376,6 +380,10 @@ class ControlLoop:
             reason, message = "interrupted", "Ctrl-C"
         except Exception as e:  # anything else: still make the arm safe, then report
             reason, message = "exception", f"{type(e).__name__}: {e}"
+        if keep_torque and reason in ("completed", "stopped"):
+            self._hold()  # stays armed: the next run continues with torque on
+            return LoopReport(reason, message, self.stats.summary(), dataclasses.asdict(self.safety.counts),
+                              {}, False, [])
         return self._shutdown(reason, message, started)
 
     def _ticks(self, duration_s: float | None, max_ticks: int | None) -> None:
@@ -391,12 +399,17 @@ class ControlLoop:
             self.stats.starts.append(start)
             self.stats.lateness_ms.append((start - deadline) * 1e3)
             state, failures = self._read(failures)
+            target = None
             if state is not None:
                 self.stats.read_ms.append(state.read_ms)
                 obs = self.observation(state)
                 tp = time.perf_counter()
-                target = self.policy(obs)
+                try:
+                    target = self.policy(obs)
+                except (ReadError, StaleSample) as e:  # a teleop leader that did not answer
+                    failures = self._count_failure(e, failures)
                 self.stats.policy_ms.append((time.perf_counter() - tp) * 1e3)
+            if target is not None:
                 goal = self.safety(target, state)
                 self.bus.write_goal(goal, state.ticks)
                 self.stats.writes += 1
@@ -461,8 +474,12 @@ class ControlLoop:
         parked = False
         hw_errors: dict[int, int] = {}
         failed: list[int] = []
+        if self.bus.port is not None:
+            # an exception inside an SDK call can leave its busy flag set: every later call would
+            # then fail with "port busy", torque off included
+            self.bus.port.is_using = False
         try:
-            if started and self.torque_on:
+            if started:
                 if reason == "hardware_error":
                     hw_errors = self.bus.hardware_errors()
                     self._hold()
@@ -479,22 +496,35 @@ class ControlLoop:
             message += "; park interrupted by a second Ctrl-C"
         finally:
             try:
-                failed = self.bus.torque_off_all() if self.torque_on or started else []
+                failed = self.bus.torque_off_all()
+                self._armed = False
             except Exception as e:  # the port itself is gone
                 failed = list(self.bus.ids)
                 message += f"; torque off failed: {e}"
         return LoopReport(reason, message, self.stats.summary(), dataclasses.asdict(self.safety.counts),
                           hw_errors, parked, failed)
 
-    def run_threaded(self, duration_s: float | None = None, max_ticks: int | None = None) -> LoopReport:
-        """The loop on its own thread; this (main) thread turns Ctrl-C into a clean stop."""
+    def run_threaded(self, duration_s: float | None = None, max_ticks: int | None = None,
+                     keep_torque: bool = False) -> LoopReport:
+        """The loop on its own thread; this (main) thread turns Ctrl-C into a clean stop, so a
+        KeyboardInterrupt never lands inside an SDK transaction."""
         box: dict = {}
-        thread = threading.Thread(target=lambda: box.setdefault("r", self.run(duration_s, max_ticks)),
-                                  name="control-50hz")
-        thread.start()
-        while thread.is_alive():
+        done = threading.Event()
+
+        def target():
             try:
-                thread.join(timeout=0.1)
+                box["r"] = self.run(duration_s, max_ticks, keep_torque)
+            finally:
+                done.set()
+
+        thread = threading.Thread(target=target, name="control-50hz")
+        thread.start()
+        # wait on an Event, not Thread.join: a KeyboardInterrupt inside join() can leave the
+        # thread looking finished while it still runs (CPython gh-90882)
+        while not done.is_set():
+            try:
+                done.wait(0.1)
             except KeyboardInterrupt:
                 self.request_stop("interrupted", "Ctrl-C")
+        thread.join()
         return box["r"]

@@ -48,8 +48,45 @@ class Controller(Protocol):
     def step(self, params: Any, carry: Any, obs: dict[str, jax.Array]) -> tuple[Any, jax.Array]: ...
 
 
+class ScriptedController:
+    """The task's scripted teleoperator (sim.teleop) in the loop: its leader commands are the
+    actions. It needs each episode's reset state, so it provides `init_from_states`."""
+
+    def __init__(self, task, seed: int = 0):
+        from sim.teleop import make_teleop
+
+        self.teleop = make_teleop(task)
+        self.seed = seed
+
+    def init(self, batch_size: int):
+        raise TypeError("ScriptedController starts from the reset states: use init_from_states")
+
+    def init_from_states(self, states):
+        n = states.obs["qpos"].shape[0]
+        # teleop draws (speeds, delays) from its own stream, disjoint from the reset keys
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(self.seed), 0x7E1E0), n)
+        return jax.vmap(self.teleop.init)(keys, states.obs, states.info["start_cmd"])
+
+    def step(self, params, carry, obs):
+        action, carry = jax.vmap(self.teleop.step)(obs, carry)
+        return carry, action
+
+
+class ReplayController:
+    """Plays a fixed per-episode action table open loop: `params` is an (N, T, 7) array.
+
+    A constant table is the deliberately broken policy; a table of recorded leader commands
+    replays a teleoperator."""
+
+    def init(self, batch_size: int):
+        return jnp.int32(0)
+
+    def step(self, table, t, obs):
+        return t + 1, table[:, jnp.minimum(t, table.shape[1] - 1)]
+
+
 # Traces the rollout can record per control step, each (T, N, ...) inside the scan.
-TRACE_KEYS = ("action", "qpos", "effort", "force_x")
+TRACE_KEYS = ("action", "qpos", "effort", "env_state", "force_x")
 
 
 def build_rollout(task, controller: Controller, n_steps: int, *, obs_keys: Sequence[str] | None = None,
@@ -75,20 +112,23 @@ def build_rollout(task, controller: Controller, n_steps: int, *, obs_keys: Seque
 
     def rollout(params, keys):
         states = reset(keys)
-        carry = controller.init(keys.shape[0])
+        if hasattr(controller, "init_from_states"):
+            carry = controller.init_from_states(states)
+        else:
+            carry = controller.init(keys.shape[0])
 
         def body(c, t):
             states, carry = c
-            carry, action = controller.step(params, carry, policy_obs(states.obs))
+            seen = states.obs
+            carry, action = controller.step(params, carry, policy_obs(seen))
             action = action.astype(jnp.float32)
             states = step(states, action)
             trace = {}
             if "action" in record:
                 trace["action"] = action
-            if "qpos" in record:
-                trace["qpos"] = states.obs["qpos"]
-            if "effort" in record:
-                trace["effort"] = states.obs["effort"]
+            for k in ("qpos", "effort", "env_state"):
+                if k in record:  # the observation the controller saw at this step
+                    trace[k] = seen[k]
             if "force_x" in record:
                 trace["force_x"] = force_x_fn(states)
             if progress is not None:
@@ -131,7 +171,7 @@ def check_compatible(config, task_name: str, task) -> None:
             f"task {task_name!r} is evaluated state-only (no camera rendering in sim.eval). "
             f"Train a state-only config instead, e.g. python -m actjax.train --config "
             f"{task_name}_{config.variant.value}")
-    env_dim = task_env_state_dim(task)
+    env_dim = task.env_state_dim
     if m.env_state_dim not in (0, env_dim):
         raise EvalError(
             f"checkpoint config {config.name!r} expects env_state of {m.env_state_dim} values but "
@@ -139,11 +179,6 @@ def check_compatible(config, task_name: str, task) -> None:
     if m.joint_dim != 7 or m.action_dim != 7:
         raise EvalError(f"checkpoint config {config.name!r} has joint_dim {m.joint_dim} / "
                         f"action_dim {m.action_dim}; the simulated ViperX-300s has 7 joints")
-
-
-def task_env_state_dim(task) -> int:
-    spec = jax.eval_shape(task.reset, jax.random.PRNGKey(0))
-    return int(spec.obs["env_state"].shape[-1])
 
 
 def obs_keys_for(config) -> tuple[str, ...]:
@@ -175,6 +210,11 @@ class EvalResult:
     seconds_compile: float
     seconds_run: float
     control_steps: int  # N × T
+    traces: dict[str, np.ndarray]  # what `record` asked for, (N, T, ...)
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.control_steps / self.seconds_run
 
 
 def outcomes(task, states) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -197,72 +237,167 @@ def mode_label(task, labels: dict) -> str:
     return task.mode_names[int(v)] if isinstance(v, int | np.integer) else str(v)
 
 
-def evaluate_controller(task_name: str, controller: Controller, params, *, episodes: int, seed: int,
-                        variant: str, obs_keys=None, n_steps: int | None = None,
-                        show_progress: bool = True, task=None, train_seed: int | None = None,
-                        extra: dict | None = None) -> EvalResult:
-    """Run `episodes` closed-loop episodes of `controller` on `task_name` as one jitted program."""
+def force_x_fn_for(task):
+    """Batched end-effector Fₓ proxy of the follower (sim.wrench), or None for tasks without it."""
+    from sim.wrench import ee_force_x
+
+    return jax.vmap(lambda s: ee_force_x(task, s))
+
+
+# Compiled evaluation programs by signature (task, model/runtime config, N, traces): the policy's
+# params and norm stats are arguments, so every checkpoint of one config (seeds, datasets) reuses
+# one compile.
+_PROGRAMS: dict[Any, Any] = {}
+_BAR: list = [None]  # the progress bar of the running evaluation (programs outlive their bar)
+
+
+def _progress(t):
+    if _BAR[0] is not None:
+        _BAR[0].update(t)
+
+
+def evaluate_controller(task, controller: Controller, params, *, episodes: int, seed: int,
+                        variant: str, obs_keys=None, record: Sequence[str] = (),
+                        n_steps: int | None = None, show_progress: bool = True,
+                        train_seed: int | None = None, extra: dict | None = None,
+                        cache_key: Any = None) -> EvalResult:
+    """Run `episodes` closed-loop episodes of `controller` on `task` as one jitted program.
+
+    `task` is a sim task object or a registered name. Foam Stop also records the Fₓ trace.
+    `cache_key` (hashable) names the program so that later calls with the same key and the same
+    argument shapes reuse its compilation (the controller must then be equivalent)."""
     from sim import tasks as sim_tasks
 
-    task = task if task is not None else sim_tasks.make(task_name)
+    task_name = task if isinstance(task, str) else registered_name(task)
+    task = sim_tasks.make(task) if isinstance(task, str) else task
     n_steps = int(n_steps or task.episode_steps)
-    want_fx = task_name == "foam_stop"
-    fx_fn = None
-    if want_fx:
-        from sim.wrench import ee_force_x
-
-        fx_fn = jax.vmap(lambda s: ee_force_x(task, s))
-    bar = _Progress(n_steps, f"{task_name}: {episodes} episodes × {n_steps} steps") \
-        if show_progress else None
-    fn = build_rollout(task, controller, n_steps, obs_keys=obs_keys,
-                       record=("force_x",) if want_fx else (), force_x_fn=fx_fn,
-                       progress=bar.update if bar else None)
+    record = tuple(record)
+    if task_name == "foam_stop" and "force_x" not in record:
+        record += ("force_x",)
     keys = eval_keys(seed, episodes)
+    bar = _Progress(n_steps, f"{task_name}: {episodes} episodes") if show_progress else None
+    key = None if cache_key is None else (cache_key, task_name, task.config, n_steps, record,
+                                          tuple(obs_keys or ()), episodes)
     t0 = time.perf_counter()
-    compiled = fn.lower(params, keys).compile()
+    compiled = _PROGRAMS.get(key) if key is not None else None
+    if compiled is None:
+        fn = build_rollout(task, controller, n_steps, obs_keys=obs_keys, record=record,
+                           force_x_fn=force_x_fn_for(task) if "force_x" in record else None,
+                           progress=_progress)
+        if bar:
+            bar.status(f"compiling the evaluation program ({task_name}, N={episodes}; "
+                       "takes a minute or more on a small CPU) ...")
+        compiled = fn.lower(params, keys).compile()
+        if key is not None:
+            _PROGRAMS[key] = compiled
     t1 = time.perf_counter()
-    if bar:
-        bar.start()
-    states, traces = jax.block_until_ready(compiled(params, keys))
+    _BAR[0] = bar
+    try:
+        if bar:
+            bar.start()
+        states, traces = jax.block_until_ready(compiled(params, keys))
+    finally:
+        if bar:
+            bar.stop()
+        _BAR[0] = None
     t2 = time.perf_counter()
-    if bar:
-        bar.stop()
     modes, success = outcomes(task, states)
-    roll = Rollouts(task_name, variant, modes, success,
-                    force_x=np.asarray(traces["force_x"]) if want_fx else None,
+    traces = {k: np.asarray(v) for k, v in traces.items()}
+    roll = Rollouts(task_name, variant, modes, success, force_x=traces.get("force_x"),
                     train_seed=train_seed, eval_seed=seed,
                     extra={"episode_steps": n_steps, **(extra or {})})
-    return EvalResult(roll, t1 - t0, t2 - t1, episodes * n_steps)
+    return EvalResult(roll, t1 - t0, t2 - t1, episodes * n_steps, traces)
 
 
-def evaluate_checkpoint(run_dir: str | Path, *, task: str | None = None, episodes: int = 50,
-                        seed: int = 0, show_progress: bool = True, step: int | None = None
-                        ) -> EvalResult:
+def policy_controller(policy):
+    """(controller, params) of a Policy with its norm stats as a traced argument next to the model
+    params, so one compiled program serves every checkpoint of the same config."""
+    from actjax.policy import make_chunk_fn
+
+    config, graphdef = policy.config, policy.graphdef
+
+    def chunk_fn(p, obs):
+        return make_chunk_fn(config, graphdef, p["norm"])(p["model"], obs)
+
+    ctrl = dataclasses.replace(policy.controller(), chunk_fn=chunk_fn)
+    return ctrl, {"model": policy.params, "norm": policy.norm_stats}
+
+
+def registered_name(task) -> str:
+    from sim.tasks import TASKS
+
+    for name, cls in TASKS.items():
+        if type(task) is cls:
+            return name
+    raise EvalError(f"{type(task).__name__} is not a registered sim task ({sorted(TASKS)})")
+
+
+def peek_config(run_dir: Path, step: int | None = None):
+    """The config a run folder's checkpoint was trained with, without reading its arrays."""
+    from actjax import checkpoint
+
+    class _Found(Exception):
+        pass
+
+    def stop_at_config(saved):  # restore() calls this with the saved config before any array IO
+        raise _Found(saved)
+
+    try:
+        checkpoint.restore(run_dir, stop_at_config, step=step, items=("params",))
+    except _Found as found:
+        return found.args[0]
+    raise EvalError(f"could not read the config of {run_dir}")
+
+
+def load_checked(run_dir: str | Path, task: str | None = None, step: int | None = None):
+    """(Policy, task name, task, run folder), refusing what the sim task cannot feed before any
+    parameters are read or anything is compiled."""
+    from actjax.checkpoint import load_for_inference
     from actjax.policy import Policy
     from sim import tasks as sim_tasks
 
     run_dir = resolve_run(run_dir)
-    policy = Policy.load(run_dir) if step is None else Policy.load(run_dir, step=step)
+    saved = peek_config(run_dir, step)
+    task_name = infer_task(saved, task)
+    check_compatible(saved, task_name, sim_tasks.TASKS[task_name])
+    config, params, norm_stats = load_for_inference(run_dir, step)
+    # no warm-up: the chunk function is compiled inside the evaluation program
+    policy = Policy(config, params, norm_stats, warmup_batch=None)
+    return policy, task_name, sim_tasks.make(task_name), run_dir
+
+
+def evaluate_checkpoint(run_dir: str | Path, *, task: str | None = None, episodes: int = 50,
+                        seed: int = 0, show_progress: bool = True, step: int | None = None,
+                        record: Sequence[str] = ()) -> EvalResult:
+    """Evaluate a training run's checkpoint (normalisation from the checkpoint) on its sim task."""
+    policy, task_name, task_obj, run_dir = load_checked(run_dir, task, step)
     config = policy.config
-    task_name = infer_task(config, task)
-    task_obj = sim_tasks.make(task_name)
-    check_compatible(config, task_name, task_obj)
-    return evaluate_controller(task_name, policy.controller(), policy.params, episodes=episodes,
-                               seed=seed, variant=config.variant.value,
-                               obs_keys=obs_keys_for(config), task=task_obj,
-                               show_progress=show_progress, train_seed=config.train.seed,
-                               extra={"checkpoint": str(run_dir), "config": config.name})
+    ctrl, params = policy_controller(policy)
+    return evaluate_controller(task_obj, ctrl, params, episodes=episodes, seed=seed,
+                               variant=config.variant.value, obs_keys=obs_keys_for(config),
+                               record=record, show_progress=show_progress,
+                               train_seed=config.train.seed,
+                               cache_key=("policy", config.model, config.variant, ctrl.chunk,
+                                          ctrl.temporal_ensemble, ctrl.ensemble_k,
+                                          ctrl.n_action_steps),
+                               extra={"checkpoint": str(run_dir), "config": config.name,
+                                      "dataset": config.data.path or ""})
 
 
 class _Progress:
     """A rich progress bar fed from inside the scan via jax.debug.callback."""
 
     def __init__(self, total: int, label: str):
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
+        self._console = Console(stderr=True)
         self._p = Progress("[bold]{task.description}", BarColumn(), MofNCompleteColumn(),
-                           "control steps", TimeElapsedColumn(), transient=False)
+                           "control steps", TimeElapsedColumn(), console=self._console)
         self._total, self._label, self._id = total, label, None
+
+    def status(self, text: str):
+        self._console.print(text)
 
     def start(self):
         self._p.start()

@@ -24,7 +24,7 @@ from flax import struct
 
 from sim.tasks.base import ContactTask
 
-WINDOW = 8  # control ticks (160 ms) over which the operator judges the follower's speed
+WINDOW = 10  # control ticks (200 ms) over which the operator judges the follower's speed
 
 
 @struct.dataclass
@@ -49,7 +49,7 @@ class TeleopConfig:
     descend_speed: tuple[float, float] = (0.02, 0.035)  # m/s, approaching contact
     reaction_s: tuple[float, float] = (0.06, 0.2)  # s after the stall is visible
     stall_ratio: float = 0.35  # follower speed / leader speed below which it "stalls"
-    arm_ratio: float = 0.7  # ... above which it is "moving with the leader"
+    arm_ratio: float = 0.85  # ... above which it is "moving with the leader"
     approach_clearance: float = 0.035  # m above the highest possible object top
 
 

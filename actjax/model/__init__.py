@@ -16,6 +16,8 @@ __all__ = [
     "abstract_model",
     "act_loss",
     "count_params",
+    "init_model",
+    "init_state",
     "kl_divergence",
     "merge_params",
 ]
@@ -25,6 +27,25 @@ def abstract_model(config: ModelConfig) -> tuple[nnx.GraphDef, nnx.State]:
     """(graphdef, state of ShapeDtypeStructs) without allocating anything."""
     model = nnx.eval_shape(lambda: ACT(config, rngs=nnx.Rngs(0)))
     return nnx.split(model)
+
+
+def init_state(config: ModelConfig, seed: int = 0) -> tuple[nnx.GraphDef, nnx.State]:
+    """(graphdef, freshly initialised state), built in one compiled program.
+
+    Much faster than eager construction, which dispatches every initialiser separately.
+    """
+    graphdef, _ = abstract_model(config)
+
+    @jax.jit
+    def init(key):
+        return nnx.state(ACT(config, rngs=nnx.Rngs(params=key)))
+
+    return graphdef, init(jax.random.key(seed))
+
+
+def init_model(config: ModelConfig, seed: int = 0) -> ACT:
+    """A freshly initialised ACT (see `init_state`)."""
+    return nnx.merge(*init_state(config, seed))
 
 
 def count_params(config: ModelConfig, trainable_only: bool = True) -> int:

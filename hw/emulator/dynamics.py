@@ -29,6 +29,7 @@ class FirstOrderJoints:
         self.qd = np.zeros_like(self.q)
         self.current = np.zeros_like(self.q)
         self.vmax = np.broadcast_to(np.asarray(vmax, dtype=np.float64), self.q.shape).copy()
+        self.load = np.zeros_like(self.q)  # A drawn to hold an external load (gravity, a push)
         self.t = None
 
     def _free_motion(self, t: float, mask: np.ndarray) -> None:
@@ -50,7 +51,7 @@ class FirstOrderJoints:
             v = np.where(torque, v, 0.0)
             self.q = self.q + v * dt
             self.qd = v
-            self.current = np.where(torque, np.clip(KP_A_PER_RAD * err, -cap, cap), 0.0)
+            self.current = np.where(torque, np.clip(KP_A_PER_RAD * err + self.load, -cap, cap), 0.0)
             if not torque.all():
                 self._free_motion(self.t, ~torque)
 

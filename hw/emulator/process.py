@@ -34,6 +34,10 @@ class EmulatorClient:
     def writes(self, bus: str | None = None, since: int = 0) -> list[dict]:
         return self.call("writes", bus=bus, since=since)
 
+    def goal_writes(self, bus: str) -> list[dict]:
+        """Every Goal Position write (WRITE or SYNC_WRITE) the bus received, in order."""
+        return [w for w in self.writes(bus) if w["addr"] == 116 and w["size"] == 4]
+
     def reg(self, bus: str, dxl_id: int, item: str) -> int:
         return self.call("reg", bus=bus, id=dxl_id, item=item)
 
@@ -42,6 +46,10 @@ class EmulatorClient:
 
     def joints(self, bus: str) -> dict:
         return self.call("joints", bus=bus)
+
+    def load(self, bus: str, joint: int, amps: float) -> None:
+        """An external load on a joint: the torqued servos draw `amps` (A, master + shadow)."""
+        self.call("load", bus=bus, joint=joint, amps=amps)
 
     def object_pose(self, bus: str):
         return self.call("object_pose", bus=bus)

@@ -144,6 +144,9 @@ class EmulatorServer:
             if cmd == "object_pose":
                 pose = self.buses[msg["bus"]].backend.object_pose()
                 return None if pose is None else np.asarray(pose).tolist()
+            if cmd == "load":
+                self.buses[msg["bus"]].backend.load[int(msg["joint"])] = float(msg["amps"])
+                return True
             if cmd == "backend":
                 return self.buses[msg["bus"]].backend.info()
             if cmd == "stop":

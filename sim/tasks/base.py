@@ -8,7 +8,9 @@ the Dynamixel servo law (sim/servo.py) and by the task's external force law (`ap
 A task subclasses `ContactTask` and fills in the hooks:
   scene, env_state_dim, mode_names, mode_key   class attributes
   default_config()                              a frozen dataclass extending TaskConfig
-  reset_task(rng, data) -> (data, info)         place the object (mocap), draw the hidden mode
+  reset_task(rng, data) -> (data, info)         place the object, draw the hidden mode; per-episode
+                                                model fields go in info["model_fields"]
+                                                (see `place_bodies`)
   env_state(data, info) -> (E,)                 only what a camera could give (planar pose ...)
   update_task(data, info) -> info               running quantities after each control step
   task_metrics(data, info) -> dict              must contain "success" (bool) for the episode so far
@@ -28,6 +30,7 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -91,6 +94,7 @@ class ContactTask:
         self.robot = robot_lib.Robot.from_model(self.mj_model)
         self.kinematics = robot_lib.Kinematics.from_model(self.mj_model)
         self.mjx_model = mjx.put_model(self.mj_model)
+        self._start_gravity = self._gravity_torque(np.asarray(self.start_command(None)))
         self.n_substeps = int(round(cfg.ctrl_dt / cfg.sim_dt))
         self.episode_steps = int(round(cfg.episode_seconds / cfg.ctrl_dt))
 
@@ -125,12 +129,22 @@ class ContactTask:
         return data.site_xpos[self.robot.tcp_site]
 
     def start_command(self, rng) -> jax.Array:
-        """The leader's first command: the start TCP (with noise), tool down, gripper closed."""
+        """The leader's first command: the start TCP (with noise; none for rng=None), tool down,
+        gripper closed."""
         cfg = self.config
-        p = jnp.asarray(cfg.start_tcp) + jax.random.uniform(
-            rng, (3,), minval=-cfg.start_tcp_noise, maxval=cfg.start_tcp_noise)
+        p = jnp.asarray(cfg.start_tcp, jnp.float32)
+        if rng is not None:
+            p = p + jax.random.uniform(rng, (3,), minval=-cfg.start_tcp_noise,
+                                       maxval=cfg.start_tcp_noise)
         q6 = self.kinematics.ik_tool_down(p)
         return jnp.concatenate([q6, jnp.array([robot_lib.GRIPPER_CLOSED])]).astype(jnp.float32)
+
+    def _gravity_torque(self, q7: np.ndarray) -> np.ndarray:
+        """Joint gravity torque (7,) at rest in pose q7 (C MuJoCo, host side)."""
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:] = np.asarray(self.robot.full_qpos(self.mj_model.qpos0, q7))
+        mujoco.mj_forward(self.mj_model, d)
+        return d.qfrc_bias[self.robot.dof_adr].astype(np.float32)
 
     def _observe(self, data: mjx.Data, info: dict, rng) -> dict[str, jax.Array]:
         scfg = self.config.servo
@@ -147,17 +161,18 @@ class ContactTask:
     def reset(self, rng) -> State:
         r_cmd, r_task, r_obs, r_next = jax.random.split(rng, 4)
         goal = self.start_command(r_cmd)
-        m, rb = self.mjx_model, self.robot
-        data = mjx.make_data(m)
+        rb = self.robot
+        data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, goal))
         data, info = self.reset_task(r_task, data)
-        # start in static equilibrium: the follower hangs below its goal by gravity / kp
-        data = mjx.forward(m, data)
-        kp = jnp.asarray(self.config.servo.kp)
-        gravity = data.qfrc_bias[rb.dof_adr]
-        q_follow = goal - gravity / kp
-        data = mjx.forward(m, data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, q_follow)))
-        servo = servo_lib.init_state(goal).replace(torque=gravity.astype(jnp.float32))
+        m = self.model(info)
+        # start in static equilibrium: the follower hangs below its goal by gravity / kp (gravity
+        # torque of the nominal start pose, computed once on the host: keeps mjx.forward out of
+        # the compiled reset; the first mjx.step recomputes every derived quantity anyway)
+        gravity = jnp.asarray(self._start_gravity)
+        q_follow = goal - gravity / jnp.asarray(self.config.servo.kp)
+        data = mjx.kinematics(m, data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, q_follow)))
+        servo = servo_lib.init_state(goal).replace(torque=gravity)
         info = {**info, "rng": r_next, "step": jnp.int32(0), "servo": servo,
                 "start_cmd": goal, "prev_tcp": self.tcp_pos(data)}
         info = self.update_task(data, info)
@@ -167,8 +182,9 @@ class ContactTask:
                      metrics=metrics, info=info)
 
     def step(self, state: State, action) -> State:
-        cfg, rb, m = self.config, self.robot, self.mjx_model
+        cfg, rb = self.config, self.robot
         info = dict(state.info)
+        m = self.model(info)
         rng, r_obs = jax.random.split(info["rng"])
         action = jnp.clip(jnp.asarray(action, jnp.float32), rb.jnt_range[:, 0], rb.jnt_range[:, 1])
         goal, servo = servo_lib.command(cfg.servo, info["servo"], action)
@@ -196,6 +212,24 @@ class ContactTask:
         metrics["success"] = metrics["success"] & ~metrics["nan"]
         return metrics
 
+    def place_bodies(self, placements: dict) -> dict[str, jax.Array]:
+        """Per-episode model fields that put static bodies at new poses:
+        `{"body": (pos (3,), quat (4,))}` -> `{"body_pos", "body_quat"}` for info["model_fields"].
+
+        MJX does not move the children of mocap bodies (it overwrites mocap xpos after the tree
+        pass), so objects with jointed parts are placed through the model's body_pos instead."""
+        pos = jnp.asarray(self.mj_model.body_pos, jnp.float32)
+        quat = jnp.asarray(self.mj_model.body_quat, jnp.float32)
+        for name, (p, q) in placements.items():
+            bid = body_index(self.mj_model, name)
+            pos, quat = pos.at[bid].set(p), quat.at[bid].set(q)
+        return {"body_pos": pos, "body_quat": quat}
+
+    def model(self, info: dict) -> mjx.Model:
+        """The MJX model of this episode: the shared one with info["model_fields"] replaced."""
+        fields = info.get("model_fields")
+        return self.mjx_model.replace(**fields) if fields else self.mjx_model
+
     def tcp_speed(self, data: mjx.Data, info: dict) -> jax.Array:
         """TCP speed over the last control step [m/s] (call in update_task, before prev_tcp moves)."""
         return jnp.linalg.norm(self.tcp_pos(data) - info["prev_tcp"]) / self.config.ctrl_dt
@@ -218,10 +252,22 @@ def yaw_quat(yaw):
 
 
 def mocap_index(m: mujoco.MjModel, body: str) -> int:
+    """Index into data.mocap_pos of a mocap body.
+
+    Caution (MJX 3.17): mjx.kinematics writes mocap_pos/quat into xpos/xquat *after* computing the
+    body tree, so bodies *below* a mocap body stay at their model pose. A mocap body may carry geoms
+    but no jointed children; move jointed objects with `ContactTask.place_bodies` instead."""
     bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
     if bid < 0 or m.body_mocapid[bid] < 0:
         raise KeyError(f"body {body!r} is not a mocap body of the scene")
     return int(m.body_mocapid[bid])
+
+
+def body_index(m: mujoco.MjModel, body: str) -> int:
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+    if bid < 0:
+        raise KeyError(f"body {body!r} not in the scene")
+    return int(bid)
 
 
 def joint_qpos_adr(m: mujoco.MjModel, joint: str) -> int:

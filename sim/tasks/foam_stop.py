@@ -28,9 +28,9 @@ class FoamStopConfig(base.TaskConfig):
     center: tuple[float, float] = (0.36, 0.0)
     half_range: tuple[float, float] = (0.04, 0.06)  # uniform planar offset [m]
     yaw_range: float = 0.5  # rad
-    stiffness: float = 1500.0  # N/m
-    damping: float = 15.0  # N*s/m
-    force_band: tuple[float, float] = (0.5, 6.0)  # N, success band
+    stiffness: float = 3000.0  # N/m
+    damping: float = 20.0  # N*s/m
+    force_band: tuple[float, float] = (2.5, 15.0)  # N, success band
     max_compression: float = 0.012  # m; beyond this the gripper pushed through
     rest_speed: float = 0.01  # m/s
     rest_seconds: float = 0.5
@@ -50,7 +50,6 @@ class FoamStop(base.ContactTask):
         m = super().build_model()
         self._foam_q = base.joint_qpos_adr(m, "foam_z")
         self._foam_dof = base.joint_dof_adr(m, "foam_z")
-        self._mocap = base.mocap_index(m, "foam_base")
         jid = m.joint("foam_z").id
         m.jnt_stiffness[jid] = self.config.stiffness
         m.dof_damping[self._foam_dof] = self.config.damping
@@ -62,10 +61,9 @@ class FoamStop(base.ContactTask):
         xy, yaw = base.uniform_planar_pose(r_pose, cfg.center, cfg.half_range, cfg.yaw_range)
         mode = jax.random.randint(r_mode, (), 0, len(cfg.heights))
         height = jnp.asarray(cfg.heights, jnp.float32)[mode]
-        data = data.replace(
-            mocap_pos=data.mocap_pos.at[self._mocap].set(jnp.concatenate([xy, height[None]])),
-            mocap_quat=data.mocap_quat.at[self._mocap].set(base.yaw_quat(yaw)))
-        info = {self.mode_key: mode.astype(jnp.int32), "height": height, "pose": jnp.append(xy, yaw),
+        fields = self.place_bodies({"foam_base": (jnp.concatenate([xy, height[None]]),
+                                                  base.yaw_quat(yaw))})
+        info = {"model_fields": fields, self.mode_key: mode.astype(jnp.int32), "height": height, "pose": jnp.append(xy, yaw),
                 "rest_ticks": jnp.int32(0), "max_compression": jnp.float32(0.0),
                 "force": jnp.float32(0.0), "tcp_speed": jnp.float32(0.0)}
         return data, info
@@ -101,15 +99,18 @@ class FoamStop(base.ContactTask):
 @dataclasses.dataclass(frozen=True)
 class FoamStopTeleopConfig(teleop.TeleopConfig):
     pause_s: tuple[float, float] = (0.2, 0.4)  # hover above the block before descending
-    press_depth: tuple[float, float] = (0.001, 0.003)  # m: hold the leader this far below the
-    # follower position at which the stall was noticed ("light contact")
-    settle_speed: float = 0.02  # m/s
+    stall_ratio: float = 0.55  # the foam slows the follower to ~1/3 of the leader's speed
+    press_depth: tuple[float, float] = (0.0, 0.001)  # m: keep the follower this far below where
+    # it was when the operator reacted to the stall ("light contact"), by watching it
+    settle_gain: float = 0.15  # per tick, of the follower's height error fed to the leader
+    settle_speed: float = 0.02  # m/s, fastest leader correction while settling
 
 
 @teleop.register("foam_stop")
 class FoamStopTeleop(teleop.ScriptedTeleop):
     """Hover above the block, descend at a steady speed, and when the follower visibly stalls on the
-    foam (after a reaction time), settle the leader just below where it stalled and hold."""
+    foam (after a reaction time), hold the follower where it was then: the operator moves the
+    leader by what they see of the follower's height (slow visual servo), never by force."""
 
     config_class = FoamStopTeleopConfig
     APPROACH, DESCEND, SETTLE = 0, 1, 2
@@ -131,18 +132,21 @@ class FoamStopTeleop(teleop.ScriptedTeleop):
         tcp_approach = teleop.move_toward(ts.tcp, above, p["move_speed"] * dt)
         descending = ts.tick - ts.phase_tick >= p["pause_ticks"]
         tcp_descend = ts.tcp - down * jnp.where(descending, p["descend_speed"] * dt, 0.0)
-        settle_goal = ts.anchor - down * p["press_depth"]
-        tcp_settle = teleop.move_toward(ts.tcp, settle_goal, c.settle_speed * dt)
+        seen_z = ts.follower_hist[-3:, 2].mean()  # a glance, not one encoder sample
+        dz = jnp.clip(c.settle_gain * (ts.anchor[2] - p["press_depth"] - seen_z),
+                      -c.settle_speed * dt, c.settle_speed * dt)
+        tcp_settle = ts.tcp + down * dz
         ph = ts.phase
         tcp = jnp.where(ph == self.APPROACH, tcp_approach,
                         jnp.where(ph == self.DESCEND, tcp_descend, tcp_settle))
 
         watched, react = self.watch_descent(ts, p["descend_speed"])
-        in_descent = (ph == self.DESCEND) & descending
+        # judge the follower's speed only once the window holds descent alone
+        in_descent = (ph == self.DESCEND) & (ts.tick - ts.phase_tick >= p["pause_ticks"] + teleop.WINDOW)
         ts = jax.tree.map(lambda a, b: jnp.where(in_descent, a, b), watched, ts)
         ts = ts.replace(tcp=tcp)
         reached = (ph == self.APPROACH) & (jnp.linalg.norm(tcp_approach - above) < 1e-4)
         ts = self.enter(ts, reached, self.DESCEND)
         stop = in_descent & react
-        ts = ts.replace(anchor=jnp.where(stop, ts.follower_hist[-1], ts.anchor))
+        ts = ts.replace(anchor=jnp.where(stop, ts.follower_hist[-3:].mean(0), ts.anchor))
         return self.enter(ts, stop, self.SETTLE)

@@ -126,6 +126,19 @@ def write_lerobot_folder(case: str, dest: Path) -> Path:
     return dest
 
 
+def jitted_model(conv):
+    """`(obs, action=None, is_pad=None) -> (pred, (mu, logvar))`, merged inside one jax.jit."""
+    from actjax.model import abstract_model, merge_params
+
+    graphdef, state = nnx.split(merge_params(*abstract_model(conv.config.model), conv.params))
+
+    @jax.jit
+    def run(state, obs, action=None, is_pad=None):
+        return nnx.merge(graphdef, state)(obs, action, is_pad)
+
+    return lambda *args: run(state, *args)
+
+
 def fixture_obs(fixture, config) -> dict:
     obs = {"qpos": fixture["obs_state"]}
     if "obs_env_state" in fixture:
@@ -158,11 +171,8 @@ def test_lerobot_config_is_inferred(lerobot_case):
 
 
 def test_lerobot_chunk_and_posterior_parity(lerobot_case):
-    from actjax.model import abstract_model, merge_params
-
     case, _, fixture, conv = lerobot_case
-    graphdef, abstract = abstract_model(conv.config.model)
-    model = merge_params(graphdef, abstract, conv.params)
+    model = jitted_model(conv)
     ns = conv.norm_stats
     obs = ns.normalize_obs(fixture_obs(fixture, conv.config))
 
@@ -177,3 +187,185 @@ def test_lerobot_chunk_and_posterior_parity(lerobot_case):
     for got, want, what in ((mu, fixture["mu"], "mu"), (logvar, fixture["logvar"], "logvar")):
         err = np.abs(np.asarray(got) - want).max()
         assert err <= TOL, f"{case}: {what} max abs error {err:.2e} vs LeRobot"
+
+
+# ----------------------------------------------------------------------------------------------
+# Original ACT: the same modules under DETRVAE's names; only the first decoder layer counts
+
+_TO_ORIGINAL = (  # canonical (LeRobot) prefix -> original DETRVAE prefix
+    ("model.vae_encoder_cls_embed.", "model.cls_embed."),
+    ("model.vae_encoder_robot_state_input_proj.", "model.encoder_joint_proj."),
+    ("model.vae_encoder_action_input_proj.", "model.encoder_action_proj."),
+    ("model.vae_encoder_latent_output_proj.", "model.latent_proj."),
+    ("model.vae_encoder_pos_enc", "model.pos_table"),
+    ("model.vae_encoder.", "model.encoder."),
+    ("model.encoder_latent_input_proj.", "model.latent_out_proj."),
+    ("model.encoder_robot_state_input_proj.", "model.input_proj_robot_state."),
+    ("model.encoder_img_feat_input_proj.", "model.input_proj."),
+    ("model.encoder_1d_feature_pos_embed.", "model.additional_pos_embed."),
+    ("model.decoder_pos_embed.", "model.query_embed."),
+    ("model.encoder.", "model.transformer.encoder."),
+    ("model.decoder.", "model.transformer.decoder."),
+    ("model.backbone.", "model.backbones.0.0.body."),
+    ("model.action_head.", "model.action_head."),
+)
+
+
+def original_state_dict(lerobot_sd: dict, n_decoder_layers: int, seed: int = 7) -> dict:
+    """The LeRobot fixture's weights as the original ACT's ACTPolicy.state_dict() would name them,
+    with decoder layers 2..n filled with noise (the original never uses them) and its is-pad head."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, v in lerobot_sd.items():
+        for new, old in _TO_ORIGINAL:
+            if name.startswith(new):
+                out[old + name[len(new):]] = v
+                break
+        else:
+            raise AssertionError(f"unmapped fixture tensor {name}")
+    first = {k: v for k, v in out.items() if k.startswith("model.transformer.decoder.layers.0.")}
+    for i in range(1, n_decoder_layers):
+        for k, v in first.items():
+            out[k.replace(".layers.0.", f".layers.{i}.")] = rng.normal(size=v.shape).astype(np.float32)
+    d = out["model.query_embed.weight"].shape[1]
+    out["model.is_pad_head.weight"] = rng.normal(size=(1, d)).astype(np.float32)
+    out["model.is_pad_head.bias"] = np.zeros(1, np.float32)
+    return out
+
+
+@pytest.fixture(scope="module")
+def original_files(tmp_path_factory):
+    fixture = np.load(FIXTURES / "lerobot_cam.npz")
+    tmp = tmp_path_factory.mktemp("original")
+    ckpt = tmp / "policy_best.safetensors"
+    save_file(original_state_dict(regenerate_state_dict(fixture), 7), str(ckpt))
+    # dataset_stats as the one-line conversion of the original's pickle writes it.
+    from safetensors.numpy import load_file
+
+    st = load_file(str(FIXTURES / "lerobot_cam" / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
+    stats = {"qpos_mean": st["observation.state.mean"], "qpos_std": st["observation.state.std"],
+             "action_mean": st["action.mean"], "action_std": st["action.std"],
+             "example_qpos": np.zeros((3, 7), np.float32)}
+    (tmp / "dataset_stats.json").write_text(json.dumps({k: v.tolist() for k, v in stats.items()}))
+    return fixture, ckpt, tmp / "dataset_stats.json"
+
+
+def test_original_act_parity_first_decoder_layer(original_files):
+    fixture, ckpt, stats = original_files
+    conv = convert.from_original(ckpt, stats, camera_names=("top",), image_size=(64, 96), n_heads=4)
+    m = conv.config.model
+    assert m.n_decoder_layers == 7 and m.decoder_output == "first" and m.chunk == 8
+    model = jitted_model(conv)
+    obs = conv.norm_stats.normalize_obs(fixture_obs(fixture, conv.config))
+    chunk = conv.norm_stats.unnormalize_action(np.asarray(model(obs)[0]))
+    err = np.abs(chunk - fixture["chunk"]).max()
+    assert err <= TOL, f"original ACT layout: max abs error {err:.2e} vs the same weights in LeRobot"
+
+
+def test_original_act_needs_cameras_and_json_stats(original_files, tmp_path):
+    _, ckpt, stats = original_files
+    with pytest.raises(convert.ConversionError, match="--camera-names"):
+        convert.from_original(ckpt, stats, camera_names=(), image_size=(64, 96), n_heads=4)
+    pkl = tmp_path / "dataset_stats.pkl"
+    pkl.write_bytes(b"\x80\x04N.")
+    with pytest.raises(convert.ConversionError, match="json.dump"):
+        convert.from_original(ckpt, pkl, camera_names=("top",), image_size=(64, 96), n_heads=4)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI -> run folder -> Policy.load, and layouts that must be refused
+
+
+def test_cli_writes_a_checkpoint_policy_load_runs(tmp_path, capsys):
+    from actjax.policy import Policy
+
+    folder = write_lerobot_folder("cam", tmp_path / "lerobot")
+    out = tmp_path / "run"
+    convert.main(["lerobot", str(folder), str(out), "--name", "from_lerobot"])
+    assert "Policy.load" in capsys.readouterr().out
+    policy = Policy.load(out, warmup_batch=None)
+    assert policy.config.name == "from_lerobot"
+    fixture = np.load(FIXTURES / "lerobot_cam.npz")
+    chunk = policy.infer_chunk(fixture_obs(fixture, policy.config))
+    err = np.abs(chunk - fixture["chunk"]).max()
+    assert err <= TOL, f"Policy.load of the converted run: max abs error {err:.2e} vs LeRobot"
+    with pytest.raises(SystemExit, match="not empty"):  # never overwrites a run
+        convert.main(["lerobot", str(folder), str(out)])
+
+
+def test_unsupported_layouts_get_clear_errors(tmp_path):
+    folder = write_lerobot_folder("state", tmp_path / "ok")
+    sd = regenerate_state_dict(np.load(FIXTURES / "lerobot_state.npz"))
+
+    def rewrite(name, tensors, cfg_patch=None):
+        d = tmp_path / name
+        d.mkdir()
+        for f in folder.iterdir():
+            (d / f.name).write_bytes(f.read_bytes())
+        save_file(tensors, str(d / "model.safetensors"))
+        if cfg_patch:
+            cfg = json.loads((d / "config.json").read_text())
+            cfg.update(cfg_patch)
+            (d / "config.json").write_text(json.dumps(cfg))
+        return d
+
+    # Not an ACT checkpoint at all.
+    with pytest.raises(convert.ConversionError, match="not under 'model.'"):
+        convert.from_lerobot(rewrite("alien", {"fc.weight": np.zeros((3, 4), np.float32)}))
+    # An ACT whose feed-forward width differs between layers: no actjax layout fits.
+    bad = dict(sd)
+    bad["model.encoder.layers.1.linear1.weight"] = np.zeros((48, 32), np.float32)
+    with pytest.raises(convert.ConversionError, match=r"encoder\.layers\.1\.linear1\.kernel: shape"):
+        convert.from_lerobot(rewrite("ragged", bad))
+    # config.json and weights disagree.
+    with pytest.raises(convert.ConversionError, match="dim_model=64"):
+        convert.from_lerobot(rewrite("mismatch", sd, {"dim_model": 64}))
+    # Another backbone.
+    with pytest.raises(convert.ConversionError, match="resnet18"):
+        convert.from_lerobot(rewrite("r34", sd, {"vision_backbone": "resnet34"}))
+
+
+def test_pre_processor_lerobot_format(tmp_path):
+    """LeRobot < 0.4: stats as Normalize buffers inside model.safetensors, input_shapes config."""
+    from safetensors.numpy import load_file
+
+    new = write_lerobot_folder("state", tmp_path / "new")
+    old = tmp_path / "old"
+    old.mkdir()
+    tensors = load_file(str(new / "model.safetensors"))
+    stats = load_file(str(new / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
+    for flat, v in stats.items():
+        key, stat = flat.rsplit(".", 1)
+        module = "unnormalize_outputs" if key == "action" else "normalize_inputs"
+        tensors[f"{module}.buffer_{key.replace('.', '_')}.{stat}"] = v
+    save_file(tensors, str(old / "model.safetensors"))
+    cfg = json.loads((new / "config.json").read_text())
+    feats = {**cfg.pop("input_features"), **cfg.pop("output_features")}
+    by_type = cfg.pop("normalization_mapping")  # has no ENV entry: env_state passes raw
+    modes = {k: by_type.get(v["type"], "IDENTITY").lower() for k, v in feats.items()}
+    cfg["input_shapes"] = {k: v["shape"] for k, v in feats.items() if k != "action"}
+    cfg["output_shapes"] = {"action": feats["action"]["shape"]}
+    cfg["input_normalization_modes"] = {k: modes[k] for k in cfg["input_shapes"]}
+    cfg["output_normalization_modes"] = {"action": modes["action"]}
+    (old / "config.json").write_text(json.dumps(cfg))
+
+    conv_old, conv_new = convert.from_lerobot(old), convert.from_lerobot(new)
+    assert conv_old.norm_stats == conv_new.norm_stats
+    assert conv_old.config.model == conv_new.config.model
+
+
+def test_torch_pickles_load_weights_only(trunk_fixture, tmp_path):
+    """Runs where torch is installed (the `torch` extra); CI without torch skips it."""
+    torch = pytest.importorskip("torch")
+    sd = regenerate_state_dict(trunk_fixture)
+    torch.save({k: torch.from_numpy(v) for k, v in sd.items()}, tmp_path / "resnet18.pth")
+    got = convert.read_tensors(tmp_path / "resnet18.pth")
+    assert set(got) == set(sd) and all(np.array_equal(got[k], sd[k]) for k in sd)
+
+    class Payload:  # a pickle that would run code on load
+        def __reduce__(self):
+            return (print, ("unpickled!",))
+
+    torch.save({"x": Payload()}, tmp_path / "evil.pth")
+    with pytest.raises(convert.ConversionError, match="weights_only=True"):
+        convert.read_tensors(tmp_path / "evil.pth")

@@ -1,0 +1,75 @@
+"""Registered state-only configs of the simulated contact tasks: `<task>_<variant>`.
+
+E.g. `foam_stop_act_o_tau`, `bottle_press_act`, `plug_insert_act_tau`, `board_wipe_act_o`. They read
+follower qpos (+ effort for the *_tau variants) and the task's environment-state vector (what a
+camera would give: the object's planar pose, the plug's tilt), no images. The model is sized to
+train in minutes on a 2-core CPU; the paper's ACT (hidden 512, 4+7 layers) is `aloha_solo_*`.
+
+`actjax` never imports `sim`, so each task's env-state width is written here; tests/sim checks it
+against `sim.tasks`. Datasets: `data/examples/<task>` ships with the repo for the tasks in
+`EXAMPLE_TASKS` (made by `sim.record`, see data/examples/README.md); the others default to
+`data/sim/<task>` (`python -m sim.record --task <task> --out data/sim/<task>`).
+"""
+
+from __future__ import annotations
+
+from actjax.config import Variant, register, state_only
+
+# Task -> width of its env_state observation (sim.tasks.<task>.env_state_dim).
+SIM_TASK_ENV_STATE_DIM = {
+    "foam_stop": 3,  # foam block x, y, yaw
+    "bottle_press": 3,  # bottle x, y, yaw
+    "board_wipe": 3,  # board x, y, yaw
+    "plug_insert": 4,  # socket x, y, yaw, plug tilt
+}
+
+# Tasks whose small recorded dataset ships in data/examples/<task>.
+EXAMPLE_TASKS = ("foam_stop",)
+
+# 50 Hz control: a 50-step chunk covers one second.
+SIM_MODEL = dict(
+    hidden_dim=64,
+    ff_dim=256,
+    n_heads=4,
+    n_encoder_layers=2,
+    n_decoder_layers=2,
+    n_vae_encoder_layers=2,
+    latent_dim=16,
+    chunk=50,
+    dropout=0.1,
+)
+
+# Small model, small data: a higher learning rate than the paper's 2e-5 (which is for the
+# full-size model over 100k steps) so a CPU run of a few thousand steps converges.
+SIM_TRAIN = dict(
+    batch_size=32,
+    steps=3000,
+    lr=5e-4,
+    lr_backbone=5e-4,
+    weight_decay=1e-4,
+    grad_clip=10.0,
+    kl_weight=10.0,
+    log_every=100,
+    val_every=500,
+    ckpt_every=500,
+    keep_checkpoints=2,
+)
+
+SIM_RUNTIME = dict(temporal_ensemble=True, ensemble_k=0.01)
+
+
+def data_path(task: str) -> str:
+    return f"data/examples/{task}" if task in EXAMPLE_TASKS else f"data/sim/{task}"
+
+
+def sim_config(task: str, variant: str | Variant):
+    if task not in SIM_TASK_ENV_STATE_DIM:
+        raise KeyError(f"unknown sim task {task!r}; known: {sorted(SIM_TASK_ENV_STATE_DIM)}")
+    return state_only(task, variant, env_state_dim=SIM_TASK_ENV_STATE_DIM[task],
+                      data_path=data_path(task), model=dict(SIM_MODEL), train=dict(SIM_TRAIN),
+                      runtime=dict(SIM_RUNTIME))
+
+
+for _task in SIM_TASK_ENV_STATE_DIM:
+    for _variant in Variant:
+        register(sim_config(_task, _variant))

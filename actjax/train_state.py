@@ -1,0 +1,98 @@
+"""Functional training core: TrainState, the AdamW optimizer, `train_step` and `eval_step`.
+
+Flax NNX used functionally: the model is split once into (graphdef, params, rest) and merged
+inside the jitted step. `rest` holds non-trainable state (frozen BatchNorm statistics).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx, struct
+
+from actjax.config import Config, TrainConfig
+from actjax.model import ACT, act_loss
+from actjax.normalize import NormStats
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar: number of optimizer steps taken
+    params: nnx.State  # nnx.Param leaves (trained)
+    rest: nnx.State  # everything else in the model (frozen statistics), constant
+    opt_state: optax.OptState
+    norm_stats: NormStats
+    graphdef: nnx.GraphDef = struct.field(pytree_node=False)
+
+
+def param_labels(params) -> object:
+    """"backbone" for parameters whose path contains "backbone", else "default"."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "backbone" if "backbone" in jax.tree_util.keystr(path) else "default", params)
+
+
+def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
+    """AdamW (decoupled weight decay on all params), backbone at its own lr, optional clipping."""
+    tx = optax.multi_transform(
+        {
+            "default": optax.adamw(tc.lr, weight_decay=tc.weight_decay),
+            "backbone": optax.adamw(tc.lr_backbone, weight_decay=tc.weight_decay),
+        },
+        param_labels,
+    )
+    if tc.grad_clip is not None:
+        tx = optax.chain(optax.clip_by_global_norm(tc.grad_clip), tx)
+    return tx
+
+
+def split_model(model: ACT) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    return graphdef, params, rest
+
+
+def init_train_state(config: Config, model: ACT, norm_stats: NormStats) -> TrainState:
+    graphdef, params, rest = split_model(model)
+    opt_state = make_optimizer(config.train).init(params)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest,
+                      opt_state=opt_state, norm_stats=norm_stats, graphdef=graphdef)
+
+
+def _normalised(state: TrainState, batch: dict):
+    ns = state.norm_stats
+    obs = ns.normalize_obs({k: v for k, v in batch["obs"].items() if k == "images" or k in ns})
+    return obs, ns.normalize_action(batch["action"]), batch["action_is_pad"]
+
+
+def train_step(config: Config, key: jax.Array, state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    """One AdamW step on `batch` (real units). `key` is the run's base key; dropout and the
+    latent sample use fold_in(key, step), so a resumed run draws the same randomness."""
+    key = jax.random.fold_in(key, state.step)
+    obs, action, is_pad = _normalised(state, batch)
+
+    def loss_fn(params):
+        model = nnx.merge(state.graphdef, params, state.rest)
+        pred, (mu, logvar) = model(obs, action, is_pad, key=key, train=True)
+        return act_loss(pred, action, is_pad, mu, logvar, kl_weight=config.train.kl_weight,
+                        kind=config.train.loss)
+
+    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = make_optimizer(config.train).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+
+def eval_step(config: Config, state: TrainState, batch: dict) -> dict:
+    """Validation metrics: posterior mean z (no sampling), no dropout."""
+    obs, action, is_pad = _normalised(state, batch)
+    model = nnx.merge(state.graphdef, state.params, state.rest)
+    pred, (mu, logvar) = model(obs, action, is_pad, train=False)
+    _, metrics = act_loss(pred, action, is_pad, mu, logvar, kl_weight=config.train.kl_weight,
+                          kind=config.train.loss)
+    return metrics
+
+
+def model_pure_dict(state: TrainState) -> dict:
+    """The model's full state (params + frozen statistics) as a pure dict, for checkpoints."""
+    return nnx.to_pure_dict(nnx.merge_state(state.params, state.rest))

@@ -1,0 +1,105 @@
+"""Throughput of the whole batched evaluation, policy in the loop: control steps per second.
+
+    python bench/eval_throughput.py                      # CPU: N = 64
+    python bench/eval_throughput.py --batches 1024 4096  # GPU
+
+Times `sim.eval`'s one jitted program (vmap over N envs, lax.scan over the episode, the policy's
+chunk inference + temporal ensembling every step, the task's physics substeps, metrics and the
+Foam Stop Fₓ trace) on a registered state-only config with random weights: throughput does not
+depend on the weights. Reports compile time, the best of `--repeats` timed runs and
+control steps/s = N × T / seconds; one control step = `n_substeps` physics steps. Writes JSON to
+$OUT (device machine) or bench/results/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import sim  # noqa: E402,F401  (XLA flag before jax initialises)
+
+import jax  # noqa: E402
+
+
+def loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split(" ")[0:3].__str__()
+    except OSError:
+        return "n/a"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--config", default="foam_stop_act_o_tau")
+    p.add_argument("--batches", type=int, nargs="+", default=None,
+                   help="numbers of environments (default: 64 on CPU, 1024 4096 on GPU)")
+    p.add_argument("--episode-seconds", type=float, default=None,
+                   help="shorten episodes for a quicker measurement (default: the task's)")
+    p.add_argument("--repeats", type=int, default=2)
+    args = p.parse_args(argv)
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from actjax.config import get_config
+    from actjax.policy import Policy
+    from sim import eval as sim_eval
+    from sim.tasks import make
+
+    backend = jax.default_backend()
+    batches = args.batches or ([64] if backend == "cpu" else [1024, 4096])
+    config = get_config(args.config)
+    task_name = sim_eval.infer_task(config, None)
+    overrides = {} if args.episode_seconds is None else {"episode_seconds": args.episode_seconds}
+    task = make(task_name, **overrides)
+    policy = Policy.random_init(config, warmup_batch=None)
+    ctrl, params = sim_eval.policy_controller(policy)
+    device = jax.devices()[0]
+    rows = []
+    for n in batches:
+        res = sim_eval.evaluate_controller(task, ctrl, params, episodes=n, seed=0,
+                                           variant=config.variant.value,
+                                           obs_keys=sim_eval.obs_keys_for(config),
+                                           show_progress=False, cache_key="bench")
+        times = [res.seconds_run]
+        for _ in range(args.repeats - 1):  # same program, cached
+            times.append(sim_eval.evaluate_controller(
+                task, ctrl, params, episodes=n, seed=1, variant=config.variant.value,
+                obs_keys=sim_eval.obs_keys_for(config), show_progress=False,
+                cache_key="bench").seconds_run)
+        best = min(times)
+        rows.append({"N": n, "T": task.episode_steps, "n_substeps": task.n_substeps,
+                     "compile_s": round(res.seconds_compile, 1), "run_s": round(best, 3),
+                     "control_steps_per_s": round(n * task.episode_steps / best),
+                     "physics_steps_per_s": round(n * task.episode_steps * task.n_substeps / best),
+                     "success_rate_random_policy": float(res.rollouts.success["success"].mean())})
+    info = {"config": args.config, "task": task_name, "backend": backend,
+            "device": f"{device.device_kind} ({device.platform})",
+            "cpu_count": os.cpu_count(), "loadavg_after": loadavg(), "jax": jax.__version__,
+            "python": platform.python_version(), "rows": rows}
+    out = Path(os.environ.get("OUT") or Path(__file__).parent / "results")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"eval_throughput-{backend}.json"
+    path.write_text(json.dumps(info, indent=2))
+
+    table = Table(title=f"sim.eval throughput, {args.config} (policy in the loop) on "
+                        f"{info['device']}, load {info['loadavg_after']}")
+    for c in ("N", "T", "compile [s]", "run [s]", "control steps/s", "physics steps/s"):
+        table.add_column(c, justify="right")
+    for r in rows:
+        table.add_row(str(r["N"]), str(r["T"]), f"{r['compile_s']:.1f}", f"{r['run_s']:.2f}",
+                      f"{r['control_steps_per_s']:,}", f"{r['physics_steps_per_s']:,}")
+    Console().print(table)
+    print(f"wrote {path}")
+    return info
+
+
+if __name__ == "__main__":
+    main()

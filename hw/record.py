@@ -1,0 +1,181 @@
+"""python -m hw.record: leader-follower teleoperation recorded to an actjax EpisodeStore.
+
+The WidowX-250s leader stays limp (torque off); the ViperX-300s follower follows it at 50 Hz
+through the loop's safety filter. Each episode stores leader qpos (gripper mapped into the
+follower's range: the teleop command), follower qpos / qvel / effort (N*m), camera frames when
+sources provide them, and the achieved rate; episodes below `--min-hz` (45) are flagged in their
+labels (`rate_ok: 0`) and the console says to re-record them. Ctrl-C keeps what was recorded
+(labelled `interrupted: 1`), parks the follower and torques it off.
+
+    python -m hw.record --follower-port /dev/ttyDXL_follower --leader-port /dev/ttyDXL_leader \\
+        --out data/foam_stop_real --task foam_stop --episodes 10 --seconds 20
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from hw.arms import ARMS, leader_to_follower
+from hw.bus import DynamixelBus
+from hw.loop import ControlLoop, LoopReport, TickRecord, wait_until
+
+
+class TeleopPolicy:
+    """The 'policy' of teleoperation: read the leader, map its gripper, that is the target."""
+
+    def __init__(self, leader: DynamixelBus, follower_arm):
+        self.leader = leader
+        self.follower_arm = follower_arm
+        self.last_leader = None
+
+    def reset(self) -> None:
+        self.leader.reset_freshness()
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        q = self.leader.read_state().qpos
+        self.last_leader = q
+        return leader_to_follower(q, self.leader.arm, self.follower_arm)
+
+
+class EpisodeRecorder:
+    def __init__(self) -> None:
+        self.rows: list[TickRecord] = []
+
+    def __call__(self, rec: TickRecord) -> None:
+        self.rows.append(rec)
+
+    def achieved_hz(self) -> float:
+        if len(self.rows) < 2:
+            return 0.0
+        return (len(self.rows) - 1) / (self.rows[-1].t - self.rows[0].t)
+
+    def episode(self, labels: dict):
+        from actjax.dataset import Episode
+
+        rows = self.rows
+        images = None
+        if rows and "images" in rows[0].obs:
+            images = {c: np.stack([r.obs["images"][c] for r in rows]) for c in rows[0].obs["images"]}
+        env = np.stack([r.obs["env_state"] for r in rows]).astype(np.float32) if rows and "env_state" in rows[0].obs \
+            else None
+        return Episode(
+            follower_qpos=np.stack([r.state.qpos for r in rows]).astype(np.float32),
+            follower_qvel=np.stack([r.state.qvel for r in rows]).astype(np.float32),
+            follower_effort=np.stack([r.state.effort for r in rows]).astype(np.float32),
+            leader_qpos=np.stack([r.target for r in rows]).astype(np.float32),
+            env_state=env, images=images, labels=labels,
+        )
+
+
+def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: float = 0.05,
+                  timeout_s: float = 10.0, hz: float = 50.0) -> bool:
+    """Bring the follower to a (possibly moving) target at `speed` rad/s before recording, so the
+    first recorded ticks are not a step-clamped catch-up."""
+    period = 1.0 / hz
+    deadline = time.perf_counter()
+    t_end = deadline + timeout_s
+    follower.reset_freshness()
+    while time.perf_counter() < t_end:
+        deadline += period
+        wait_until(deadline)
+        try:
+            s = follower.read_state()
+            target = target_fn()
+        except Exception:  # noqa: BLE001 - a missed read just waits for the next tick
+            continue
+        err = target - s.qpos
+        if np.all(np.abs(err) < tol):
+            return True
+        goal = s.qpos + np.clip(err, -speed * period, speed * period)
+        follower.write_goal(np.clip(goal, follower.arm.lower, follower.arm.upper), s.ticks)
+    return False
+
+
+@dataclasses.dataclass
+class RecordArgs:
+    follower_port: str
+    leader_port: str
+    out: Path  # dataset folder (created if missing, appended to if it exists)
+    task: str = ""
+    episodes: int = 1
+    seconds: float = 10.0  # per episode
+    hz: float = 50.0
+    min_hz: float = 45.0  # episodes below this are flagged for re-recording
+    baud: int = 1_000_000
+    follower_arm: str = "vx300s_follower"
+    leader_arm: str = "wx250s_leader"
+    pause_s: float = 2.0  # between episodes (the follower holds)
+    approach_speed: float = 0.5  # rad/s, follower to the leader's pose before each episode
+    sysfs_root: str = "/sys"  # where the USB latency timer is read (tests point it elsewhere)
+    watchdog_20ms: int = 10  # servo Bus Watchdog, units of 20 ms
+
+
+def _open_store(args: RecordArgs):
+    from actjax.dataset import DatasetMeta, EpisodeStore
+
+    meta = DatasetMeta(fps=args.hz, robot="aloha_solo", task=args.task, effort_unit="N*m",
+                       source=f"hw.record teleop {args.leader_arm} -> {args.follower_arm}")
+    # appends to an existing dataset recorded with the same settings, else a clear DatasetError
+    return EpisodeStore.create(args.out, meta, exist_ok=True)
+
+
+def record(args: RecordArgs) -> list[dict]:
+    store = _open_store(args)
+    follower = DynamixelBus(args.follower_port, ARMS[args.follower_arm], args.baud, sysfs_root=args.sysfs_root)
+    leader = DynamixelBus(args.leader_port, ARMS[args.leader_arm], args.baud, sysfs_root=args.sysfs_root)
+    results = []
+    with follower, leader:
+        leader.configure()  # torque off: the operator moves it
+        follower.configure()
+        teleop = TeleopPolicy(leader, follower.arm)
+        loop = ControlLoop(follower, teleop, hz=args.hz, watchdog_20ms=args.watchdog_20ms)
+        report: LoopReport | None = None
+        for n in range(args.episodes):
+            recorder = EpisodeRecorder()
+            loop.on_tick = recorder
+            if n == 0:
+                loop.arm()
+            print(f"episode {n + 1}/{args.episodes}: moving the follower to the leader ...", flush=True)
+            follow_slowly(follower, lambda: teleop(None), speed=args.approach_speed)
+            print(f"episode {n + 1}/{args.episodes}: recording {args.seconds:.0f} s", flush=True)
+            last = n == args.episodes - 1
+            report = loop.run_threaded(duration_s=args.seconds, keep_torque=not last)
+            hz = recorder.achieved_hz()
+            labels = {"achieved_hz": round(hz, 3), "rate_ok": int(hz >= args.min_hz)}
+            if report.reason == "interrupted":
+                labels["interrupted"] = 1
+            saved = None
+            if len(recorder.rows) >= 2:
+                saved = store.append(recorder.episode(labels))
+            result = {"episode": saved, "ticks": len(recorder.rows), "achieved_hz": hz,
+                      "rate_ok": bool(hz >= args.min_hz), "loop": report.reason, "message": report.message,
+                      "torque_off_failed": report.torque_off_failed}
+            results.append(result)
+            flag = "" if hz >= args.min_hz else f"  ** below {args.min_hz:.0f} Hz: flagged, re-record it **"
+            print(f"  saved as episode {saved}: {len(recorder.rows)} ticks at {hz:.2f} Hz{flag}", flush=True)
+            if not report.ok or not (report.reason == "completed"):
+                print(report.describe(), flush=True)
+                break
+            if not last:
+                time.sleep(args.pause_s)
+        if report is not None and report.reason == "completed":
+            print(report.describe(), flush=True)
+    return results
+
+
+def main(argv=None) -> None:
+    args = tyro.cli(RecordArgs, args=argv)
+    results = record(args)
+    print(json.dumps({"results": results}), flush=True)
+    sys.exit(0 if all(r["loop"] == "completed" for r in results) else 1)
+
+
+if __name__ == "__main__":
+    main()

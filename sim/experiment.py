@@ -1,0 +1,177 @@
+"""The study in simulation: `python -m sim.experiment --tasks ... --variants ... --seeds ...`.
+
+For every task: record demonstrations with the scripted teleoperator if the dataset is missing
+(`python -m sim.record`); for every (task, variant, seed): train `<task>_<variant>` with that seed
+(`python -m actjax.train`, skipped when the run already finished, so an interrupted experiment
+continues where it stopped); evaluate each checkpoint in one batched MJX program (`sim.eval`);
+then write into one results folder:
+
+    results.md            the paper-style table, every cell "rate [lo, hi] (n)", + Foam Stop table
+    success.{json,csv,png} per task / variant / hidden mode, Wilson 95 % intervals
+    foam_force.png        Foam Stop Fₓ over the episode per variant and height mode vs demos
+    rollouts/*.npz        per-episode outcomes (rebuild the report: python -m sim.report)
+    runs/                 the training runs
+    experiment.json       settings, commands and timings
+
+Recording and training run as subprocesses (each with its own progress bar); evaluation runs
+in-process so that all seeds of one configuration share one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import sim  # noqa: F401  (XLA flag before jax initialises)
+
+VARIANTS = ("act", "act_o", "act_tau", "act_o_tau")
+
+
+@dataclasses.dataclass
+class Args:
+    """Record → train → evaluate every (task, variant, seed) and write the results folder."""
+
+    tasks: tuple[str, ...] = ("foam_stop", "bottle_press", "board_wipe", "plug_insert")
+    variants: tuple[str, ...] = VARIANTS
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds; episodes of all seeds are pooled in the table (n = episodes × seeds)."""
+    demos: int = 50
+    """Demonstrations recorded per task (when the dataset is missing)."""
+    record_seed: int = 0
+    """Root seed of the recording (must stay below 2**20; evaluation seeds start there)."""
+    episodes: int = 50
+    """Evaluation episodes per checkpoint."""
+    eval_seed: int = 0
+    steps: int | None = None
+    """Training steps (default: the config's)."""
+    batch_size: int | None = None
+    data_root: str = "data/sim"
+    """Where recorded datasets live: <data_root>/<task>-<demos>eps-seed<record_seed>."""
+    out: str | None = None
+    """Results folder (default results/<timestamp>)."""
+
+
+def dataset_path(args: Args, task: str) -> Path:
+    return Path(args.data_root) / f"{task}-{args.demos}eps-seed{args.record_seed}"
+
+
+def run_path(out: Path, task: str, variant: str, seed: int) -> Path:
+    return out / "runs" / f"{task}_{variant}-seed{seed}"
+
+
+def _run(cmd: list[str], log: list[dict]) -> None:
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold cyan]$ {' '.join(cmd)}")
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd)
+    log.append({"cmd": " ".join(cmd), "seconds": round(time.perf_counter() - t0, 1),
+                "returncode": proc.returncode})
+    if proc.returncode != 0:
+        raise SystemExit(f"command failed with exit code {proc.returncode}: {' '.join(cmd)}")
+
+
+def dataset_ready(path: Path, episodes: int) -> bool:
+    if not path.exists():
+        return False
+    from actjax.dataset.store import EpisodeStore
+
+    try:
+        return len(EpisodeStore.open(path)) >= episodes
+    except Exception:
+        return False
+
+
+def run_finished(run: Path, steps: int) -> bool:
+    """The run has a checkpoint at its final step (so training is not repeated)."""
+    ckpts = run / "checkpoints"
+    if not ckpts.is_dir():
+        return False
+    done = [int(p.name) for p in ckpts.iterdir() if p.name.isdigit()]
+    return bool(done) and max(done) >= steps
+
+
+def main(argv: list[str] | None = None) -> Path:
+    import tyro
+    from rich.console import Console
+
+    from actjax.config import get_config
+    from sim import eval as sim_eval
+    from sim.report import Rollouts, write_report
+    from sim.tasks import TASKS
+
+    args = tyro.cli(Args, args=argv)
+    console = Console()
+    bad = [t for t in args.tasks if t not in TASKS]
+    if bad:
+        raise SystemExit(f"unknown task(s) {bad}; known: {sorted(TASKS)}")
+    bad = [v for v in args.variants if v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variant(s) {bad}; choose from {VARIANTS}")
+    if not 0 <= args.record_seed < sim_eval.RECORD_SEED_LIMIT:
+        raise SystemExit(f"--record-seed must be in [0, 2**20): evaluation seeds start at 2**20")
+    out = Path(args.out or f"results/{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    log: list[dict] = []
+    meta = {"args": dataclasses.asdict(args), "commands": log, "evaluations": [],
+            "machine": f"{platform.node()} {platform.machine()} {platform.processor()}".strip()}
+
+    def save_meta():
+        (out / "experiment.json").write_text(json.dumps(meta, indent=2))
+
+    rollouts: list[Rollouts] = []
+    demo_fx = None
+    for task in args.tasks:
+        data = dataset_path(args, task)
+        if not dataset_ready(data, args.demos):
+            _run([sys.executable, "-m", "sim.record", "--task", task, "--episodes",
+                  str(args.demos), "--seed", str(args.record_seed), "--out", str(data)], log)
+            save_meta()
+        if task == "foam_stop":
+            demo_fx = sim_eval.demo_force_x(data)
+        for variant in args.variants:
+            config = get_config(f"{task}_{variant}")
+            steps = args.steps or config.train.steps
+            for seed in args.seeds:
+                run = run_path(out, task, variant, seed)
+                if not run_finished(run, steps):
+                    cmd = [sys.executable, "-m", "actjax.train", "--config", config.name,
+                           "--run-dir", str(run), "--data.path", str(data),
+                           "--train.seed", str(seed), "--train.steps", str(steps)]
+                    if args.batch_size:
+                        cmd += ["--train.batch-size", str(args.batch_size)]
+                    cmd += ["--overwrite"] if run.exists() else []
+                    _run(cmd, log)
+                res = sim_eval.evaluate_checkpoint(run, task=task, episodes=args.episodes,
+                                                   seed=args.eval_seed)
+                roll = res.rollouts
+                roll.train_seed = seed
+                roll.save(out / "rollouts" / f"{task}-{variant}-seed{seed}.npz")
+                rollouts.append(roll)
+                meta["evaluations"].append({
+                    "task": task, "variant": variant, "seed": seed, "run": str(run),
+                    "success": float(roll.success["success"].mean()), "n": roll.n,
+                    "compile_s": round(res.seconds_compile, 1), "run_s": round(res.seconds_run, 1),
+                    "control_steps_per_s": round(res.steps_per_second)})
+                save_meta()
+    files = write_report(rollouts, out, demo_fx=demo_fx,
+                         settings={k: v for k, v in dataclasses.asdict(args).items()})
+    md = files["md"].read_text()
+    header = (f"Settings: {args.demos} demonstrations per task (record seed {args.record_seed}), "
+              f"training seeds {list(args.seeds)}, {args.episodes} evaluation episodes per "
+              f"checkpoint (eval seed {args.eval_seed}, disjoint from the demos), training steps "
+              f"{args.steps or 'per config'}.\n")
+    files["md"].write_text(md.replace("# Evaluation results\n", f"# Evaluation results\n\n{header}", 1))
+    save_meta()
+    console.print(f"results in {out}/ (results.md, success.png"
+                  + (", foam_force.png" if "foam_png" in files else "") + ")")
+    return out
+
+
+if __name__ == "__main__":
+    main()

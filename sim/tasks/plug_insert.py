@@ -1,0 +1,296 @@
+"""Plug Insert: push a tilted plug upright in its socket, then press it in past a detent.
+
+The paper's task: a plug rests tilted on a power strip; the gripper lightly pushes it until it
+stands vertical, then presses down with enough force to overcome the socket's friction and seat it.
+Here the plug hangs under the socket (a mocap body) on a vertical slide (insertion depth) and a
+hinge (lean about the socket's y axis). The closed finger pads are the only geoms that touch it:
+they push its side to right it and press its top to insert it (real contacts, box-box).
+
+The socket, a force law on the plug's joints (`applied_force`, every physics substep):
+* a detent bump: the upward force rises to `detent_force` over the first `detent_rise` of travel
+  and falls to zero over the next `detent_fall`; plus the slide's Coulomb friction (MJCF);
+* jamming: the bump is `jam_gain` times stronger when the lean exceeds `upright_tol` (a tilted
+  plug's pins bind), so an uncorrected plug cannot be pressed in;
+* past the bump the pins align the plug (a centring torque on the hinge).
+The follower only produces `detent_force` if its leader is commanded well below the plug top:
+the force comes from the position servos' tracking error (the implicit leader-follower cue).
+
+Randomised per episode: the socket's planar pose (x, y, yaw) and the initial lean, |lean| in
+`tilt_range` with a random side (the mode, observable). env_state = (x, y, yaw, lean): what a
+camera gives.
+
+Success: inserted (depth >= `insert_depth` with |lean| < `upright_tol`). The paper counts a
+rollout as one or two press attempts, so the task counts attempts: an attempt starts when the
+follower's fingertips come down on the plug's top (inside its footprint, at or below its upright
+top) and ends when they rise `attempt_release` above it. Metrics: "success_1" (inserted on the
+first attempt), "success" (inserted within <= 2 attempts), "attempts", "inserted".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from sim.tasks import base
+
+PLUG_HALF = (0.012, 0.018)  # plug footprint half sizes in the socket frame (x, y) [m]
+PLUG_HEIGHT = 0.04  # from the strip face to the plug's top when upright [m]
+PAD_HALF = 0.012  # closed finger block half width around the TCP [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlugInsertConfig(base.TaskConfig):
+    episode_seconds: float = 8.0
+    start_tcp: tuple[float, float, float] = (0.28, 0.0, 0.14)
+    center: tuple[float, float] = (0.36, 0.0)  # socket, uniform box around it [m]
+    half_range: tuple[float, float] = (0.03, 0.05)
+    yaw_range: float = 0.3  # rad
+    tilt_range: tuple[float, float] = (0.17, 0.44)  # |initial lean| [rad] (10 ... 25 deg)
+    detent_force: float = 40.0  # N, peak of the detent bump
+    detent_rise: float = 0.003  # m of travel to the peak
+    detent_fall: float = 0.003  # m of travel from the peak to free sliding
+    jam_gain: float = 4.0  # extra bump multiple when the lean exceeds upright_tol
+    upright_tol: float = 0.052  # rad (3 deg)
+    align_stiffness: float = 2.0  # N*m/rad centring torque once past the bump
+    insert_depth: float = 0.010  # m (seated is 0.014)
+    attempt_release: float = 0.01  # m above the top that ends a press attempt
+
+    def __post_init__(self):
+        super().__post_init__()
+        lo, hi = self.tilt_range
+        if not 0 <= lo <= hi < 0.6:
+            raise ValueError(f"PlugInsertConfig.tilt_range must satisfy 0 <= lo <= hi < 0.6 rad "
+                             f"(the hinge range), got {self.tilt_range}")
+
+
+class PlugInsert(base.ContactTask):
+    scene = "scene_plug_insert.xml"
+    env_state_dim = 4  # socket x, y, yaw, plug lean
+    mode_key = "tilt_side"
+    mode_names = ("lean_back", "lean_forward")  # lean toward / away from the robot (socket -x / +x)
+    config_class = PlugInsertConfig
+
+    def build_model(self) -> mujoco.MjModel:
+        m = super().build_model()
+        self._z_q = base.joint_qpos_adr(m, "plug_z")
+        self._z_dof = base.joint_dof_adr(m, "plug_z")
+        self._t_q = base.joint_qpos_adr(m, "plug_tilt")
+        self._t_dof = base.joint_dof_adr(m, "plug_tilt")
+        self._mocap = base.mocap_index(m, "socket")
+        self._nv = int(m.nv)
+        return m
+
+    def start_command(self, rng):
+        return super().start_command(rng)  # gripper closed: the pads form a pusher
+
+    def reset_task(self, rng, data):
+        cfg = self.config
+        r_pose, r_side, r_tilt = jax.random.split(rng, 3)
+        xy, yaw = base.uniform_planar_pose(r_pose, cfg.center, cfg.half_range, cfg.yaw_range)
+        side = jax.random.randint(r_side, (), 0, 2)
+        mag = jax.random.uniform(r_tilt, (), minval=cfg.tilt_range[0], maxval=cfg.tilt_range[1])
+        tilt = jnp.where(side == 1, mag, -mag)
+        face = jnp.float32(self.mj_model.body("socket").pos[2])
+        data = data.replace(
+            mocap_pos=data.mocap_pos.at[self._mocap].set(jnp.concatenate([xy, face[None]])),
+            mocap_quat=data.mocap_quat.at[self._mocap].set(base.yaw_quat(yaw)),
+            qpos=data.qpos.at[self._t_q].set(tilt))
+        info = {self.mode_key: side.astype(jnp.int32), "pose": jnp.append(xy, yaw).astype(jnp.float32),
+                "face_z": face, "tilt0": tilt, "pressing": jnp.bool_(False),
+                "attempts": jnp.int32(0), "inserted_attempt": jnp.int32(0),
+                "max_depth": jnp.float32(0.0)}
+        return data, info
+
+    def env_state(self, data, info):
+        return jnp.append(info["pose"], data.qpos[self._t_q])
+
+    # ------------------------------------------------------------------ socket mechanics
+    def depth(self, data) -> jax.Array:
+        return jnp.maximum(-data.qpos[self._z_q], 0.0)
+
+    def tilt(self, data) -> jax.Array:
+        return data.qpos[self._t_q]
+
+    def detent(self, depth, tilt) -> jax.Array:
+        """Upward resisting force of the socket [N] at insertion depth `depth` [m]."""
+        cfg = self.config
+        rise = cfg.detent_force * depth / cfg.detent_rise
+        fall = cfg.detent_force * jnp.clip(1.0 - (depth - cfg.detent_rise) / cfg.detent_fall, 0.0, 1.0)
+        bump = jnp.where(depth < cfg.detent_rise, rise, fall)
+        excess = jnp.clip((jnp.abs(tilt) - cfg.upright_tol) / cfg.upright_tol, 0.0, 1.0)
+        return jnp.where(depth > 0, bump * (1.0 + cfg.jam_gain * excess), 0.0)
+
+    def applied_force(self, data, info):
+        cfg = self.config
+        d, t = self.depth(data), self.tilt(data)
+        align = -cfg.align_stiffness * t * jnp.clip(d / cfg.detent_rise, 0.0, 1.0)
+        return (jnp.zeros((self._nv,), jnp.float32)
+                .at[self._z_dof].set(self.detent(d, t))
+                .at[self._t_dof].set(align))
+
+    def tcp_in_socket_frame(self, data, info) -> jax.Array:
+        p = self.tcp_pos(data)
+        x, y, yaw = info["pose"][0], info["pose"][1], info["pose"][2]
+        dx, dy = p[0] - x, p[1] - y
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        return jnp.stack([c * dx + s * dy, -s * dx + c * dy, p[2] - info["face_z"]])
+
+    def inserted(self, data) -> jax.Array:
+        cfg = self.config
+        return (self.depth(data) >= cfg.insert_depth) & (jnp.abs(self.tilt(data)) < cfg.upright_tol)
+
+    def update_task(self, data, info):
+        cfg = self.config
+        lx, ly, lz = self.tcp_in_socket_frame(data, info)
+        over_top = (jnp.abs(lx) < PLUG_HALF[0] + PAD_HALF / 2) & (jnp.abs(ly) < PLUG_HALF[1] + PAD_HALF / 2)
+        down = over_top & (lz <= PLUG_HEIGHT + 0.002)
+        released = lz > PLUG_HEIGHT + cfg.attempt_release
+        starts = down & ~info["pressing"]
+        pressing = jnp.where(starts, True, jnp.where(released, False, info["pressing"]))
+        attempts = info["attempts"] + starts.astype(jnp.int32)
+        ins = self.inserted(data)
+        first = ins & (info["inserted_attempt"] == 0)
+        # an insertion seen with no attempt counted (cannot happen with a gripper) counts as one
+        inserted_attempt = jnp.where(first, jnp.maximum(attempts, 1), info["inserted_attempt"])
+        return {**info, "pressing": pressing, "attempts": attempts,
+                "inserted_attempt": inserted_attempt,
+                "max_depth": jnp.maximum(info["max_depth"], self.depth(data))}
+
+    def task_metrics(self, data, info):
+        n = info["inserted_attempt"]
+        return {"success": (n >= 1) & (n <= 2), "success_1": n == 1, "inserted": n >= 1,
+                "attempts": info["attempts"], "inserted_attempt": n, "depth": self.depth(data),
+                "max_depth": info["max_depth"], "tilt": self.tilt(data)}
+
+
+# ---------------------------------------------------------------------- scripted teleoperator
+from sim import teleop as teleop_lib  # noqa: E402  (teleop imports sim.tasks.base only)
+
+TO_SIDE, SIDE_DOWN, PUSH, LIFT, OVER, DESCEND, PRESS, RETREAT, RETRY = range(9)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
+    push_speed: tuple[float, float] = (0.015, 0.025)  # m/s, slowing down as the plug nears upright
+    push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
+    side_clearance: float = 0.008  # m between the pads and the leaning plug before the push
+    # The operator judges "upright" by eye: usually within ~1 deg, but with probability `p_misjudge`
+    # stops at a visible 5-8 deg lean, presses, feels it jam, lifts and corrects (a second attempt).
+    p_misjudge: float = 0.2
+    residual_good: tuple[float, float] = (0.005, 0.02)  # rad
+    residual_bad: tuple[float, float] = (0.09, 0.14)  # rad
+    press_depth: tuple[float, float] = (0.025, 0.035)  # leader below the noticed contact [m]
+    press_patience_s: float = 0.6  # pressing this long at full depth without insertion = jammed
+    seated_drop: float = 0.007  # the fingertips seen this far below the contact = plug went in [m]
+    retreat: float = 0.05  # m
+
+
+@teleop_lib.register("plug_insert")
+class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
+    """Push the leaning plug's side until it looks upright, lift, come down on its top, keep
+    pushing the leader `press_depth` below the contact until the plug is seen to drop in; if it
+    does not go in (it jammed), lift and correct the lean again. Sees the socket pose and the lean
+    (env_state) and the follower's pose, never the force or the depth."""
+
+    config_class = PlugInsertTeleopConfig
+
+    def draw_params(self, rng):
+        r = jax.random.split(rng, 6)
+        c = self.config
+        miss = jax.random.uniform(r[1]) < c.p_misjudge
+        first = jnp.where(miss, teleop_lib.draw(r[2], c.residual_bad),
+                          teleop_lib.draw(r[3], c.residual_good))
+        return {**super().draw_params(r[0]), "residual_first": first,
+                "residual_retry": teleop_lib.draw(r[4], c.residual_good),
+                "push_speed": teleop_lib.draw(r[5], c.push_speed),
+                "press_depth": teleop_lib.draw(jax.random.fold_in(r[5], 1), c.press_depth),
+                "attempt": jnp.int32(0)}
+
+    def plan(self, obs, ts):
+        c, tc, p = self.config, self.task.config, ts.params
+        dt = self.dt
+        x, y, yaw, tilt = (obs["env_state"][i] for i in range(4))
+        center = jnp.stack([x, y])
+        u = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])  # the socket's x axis: the lean direction
+        face = jnp.float32(self.task.mj_model.body("socket").pos[2])
+        above = face + PLUG_HEIGHT + c.approach_clearance
+        sgn = jnp.where(tilt >= 0, 1.0, -1.0)
+        f = ts.follower_hist[-1]
+        f_local = jnp.dot(f[:2] - center, u)
+        f_lateral = jnp.linalg.norm(f[:2] - center - u * f_local)
+        ph, age = ts.phase, ts.tick - ts.phase_tick
+        residual = jnp.where(p["attempt"] == 0, p["residual_first"], p["residual_retry"])
+
+        # TO_SIDE / SIDE_DOWN: beside the leaning top, then down to the pushing height
+        lean_x = PLUG_HEIGHT * jnp.sin(jnp.abs(tilt)) + PLUG_HALF[0] * jnp.cos(tilt)
+        side_xy = center + u * sgn * (lean_x + PAD_HALF + c.side_clearance)
+        goal_side = jnp.concatenate([side_xy, above[None]])
+        tcp_side = teleop_lib.move_toward(ts.tcp, goal_side, p["move_speed"] * dt)
+        goal_down = ts.tcp.at[2].set(face + c.push_height)
+        tcp_down = teleop_lib.move_toward(ts.tcp, goal_down, p["move_speed"] * dt)
+        # PUSH: toward upright, slowing down as the lean shrinks; never past the upright contact
+        cur = jnp.dot(ts.tcp[:2] - center, u)
+        upright = sgn * (PLUG_HALF[0] + PAD_HALF - 0.0005)
+        speed = p["push_speed"] * jnp.clip(jnp.abs(tilt) / 0.15, 0.25, 1.0)
+        nxt = jnp.where(sgn > 0, jnp.maximum(cur - speed * dt, upright),
+                        jnp.minimum(cur + speed * dt, upright))
+        looks_upright = (sgn * tilt <= residual) | (jnp.abs(nxt - upright) < 1e-4)
+        holding = ts.notice_tick >= 0  # the operator has decided it is upright and is reacting
+        nxt = jnp.where(holding, cur, nxt)
+        tcp_push = jnp.concatenate([center + u * nxt, ts.tcp[2:]])
+        # LIFT / OVER: up, then above the plug's top
+        tcp_lift = teleop_lib.move_toward(ts.tcp, ts.tcp.at[2].set(above), p["move_speed"] * dt)
+        goal_over = jnp.concatenate([center, above[None]])
+        tcp_over = teleop_lib.move_toward(ts.tcp, goal_over, p["move_speed"] * dt)
+        # DESCEND: onto the top until the fingertips are seen to stop
+        tcp_desc = ts.tcp.at[2].add(-p["descend_speed"] * dt)
+        ts_w, react = self.watch_descent(ts, p["descend_speed"])
+        # PRESS: keep pushing the leader below the top
+        press_z = ts.anchor[2] - p["press_depth"]
+        tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - p["descend_speed"] * dt))
+        went_in = (f[2] < ts.anchor[2] - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
+            jnp.abs(f_local) < PLUG_HALF[0])
+        # RETREAT / RETRY: straight up
+        tcp_up = teleop_lib.move_toward(ts.tcp, ts.tcp.at[2].set(above + c.retreat),
+                                        p["move_speed"] * dt)
+
+        tcp = jnp.select(
+            [ph == TO_SIDE, ph == SIDE_DOWN, ph == PUSH, ph == LIFT, ph == OVER, ph == DESCEND,
+             ph == PRESS, ph == RETRY],
+            [tcp_side, tcp_down, tcp_push, tcp_lift, tcp_over, tcp_desc, tcp_press, tcp_lift],
+            tcp_up)
+        # the push's "looks upright" decision and the descent's stall share the reaction timer
+        notice_push = jnp.where((ph == PUSH) & (ts.notice_tick < 0) & looks_upright, ts.tick,
+                                ts.notice_tick)
+        notice_press = jnp.where((ph == PRESS) & (ts.notice_tick < 0) & went_in, ts.tick,
+                                 ts.notice_tick)
+        notice = jnp.select([ph == DESCEND, ph == PUSH, ph == PRESS],
+                            [ts_w.notice_tick, notice_push, notice_press], ts.notice_tick)
+        armed = jnp.where(ph == DESCEND, ts_w.armed, ts.armed)
+        reacted = (notice >= 0) & (ts.tick - notice >= p["reaction_ticks"])
+        ts = ts.replace(tcp=tcp, armed=armed, notice_tick=notice,
+                        anchor=jnp.where((ph == DESCEND) & react, f, ts.anchor))
+        full_depth = age * dt > p["press_depth"] / p["descend_speed"] + c.press_patience_s
+        transitions = [
+            ((ph == TO_SIDE) & (jnp.linalg.norm(goal_side - tcp) < 1e-3), SIDE_DOWN),
+            ((ph == SIDE_DOWN) & (jnp.abs(tcp[2] - goal_down[2]) < 1e-3), PUSH),
+            ((ph == PUSH) & reacted, LIFT),
+            ((ph == LIFT) & (tcp[2] >= above - 1e-3), OVER),
+            ((ph == OVER) & (jnp.linalg.norm(goal_over - tcp) < 1e-3), DESCEND),
+            ((ph == DESCEND) & react, PRESS),
+            ((ph == PRESS) & reacted, RETREAT),
+            ((ph == PRESS) & ~(notice >= 0) & full_depth, RETRY),
+            ((ph == RETRY) & (tcp[2] >= above - 1e-3), TO_SIDE),
+        ]
+        new_phase = ts.phase
+        for cond, target in transitions:
+            ts = self.enter(ts, cond, target)
+        changed = ts.phase != ph
+        ts = self.reset_watch(ts, changed)
+        retry = changed & (ph == RETRY)
+        ts = ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32)})
+        del new_phase
+        return ts

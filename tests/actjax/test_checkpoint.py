@@ -1,0 +1,131 @@
+"""Checkpoints: items, best step, fallback past a damaged step, refusing another variant (issue 3)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from actjax import checkpoint
+from actjax.config import get_config
+from actjax.model import ACT
+from actjax.normalize import NormStats
+
+
+def _stats(config) -> NormStats:
+    d = config.model.joint_dim
+    keys = ["qpos", "action"] + (["effort"] if config.model.effort_dim else [])
+    return NormStats({k: (np.arange(d) * 0.1, np.ones(d)) for k in keys})
+
+
+def write_fake_checkpoint(run_dir: Path, config, steps=(10, 20), best=None) -> dict[int, dict]:
+    """Checkpoints at `steps` whose params differ per step (params = init + step)."""
+    model = ACT(config.model, rngs=nnx.Rngs(0))
+    pure = nnx.to_pure_dict(nnx.state(model))
+    manager = checkpoint.make_manager(run_dir, keep=5)
+    written = {}
+    for s in steps:
+        params = {k: v for k, v in pure.items()}
+        params = __import__("jax").tree.map(lambda x, s=s: np.asarray(x) + s, params)
+        ts = {"step": np.asarray(s, np.int64), "rng": np.zeros(2, np.uint32),
+              "opt_state": {"00000": np.full(3, s, np.float32)}}
+        checkpoint.save(manager, s, params=params, train_state=ts,
+                        assets=checkpoint.make_assets(config, _stats(config)),
+                        val_loss=None if best is None else (0.5 if s == best else 1.0))
+        written[s] = params
+    manager.close()
+    if best is not None:
+        checkpoint.write_best(run_dir, best, 0.5)
+    return written
+
+
+def _first_leaf(tree):
+    import jax
+
+    return np.asarray(jax.tree.leaves(tree)[0])
+
+
+@pytest.fixture(scope="module")
+def debug_config():
+    return get_config("debug")
+
+
+def test_items_layout_and_latest_vs_best(tmp_path, debug_config):
+    written = write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10, 20, 30), best=20)
+    step_dir = tmp_path / "run" / "checkpoints" / "30"
+    assert {"params", "train_state", "assets"} <= {p.name for p in step_dir.iterdir()}
+    cfg, params, stats = checkpoint.load_for_inference(tmp_path / "run")  # best
+    assert cfg == debug_config and stats == _stats(debug_config)
+    np.testing.assert_array_equal(_first_leaf(params), _first_leaf(written[20]))
+    _, latest, _ = checkpoint.load_for_inference(tmp_path / "run", step=30)
+    np.testing.assert_array_equal(_first_leaf(latest), _first_leaf(written[30]))
+    (tmp_path / "run" / "best.json").unlink()
+    _, params, _ = checkpoint.load_for_inference(tmp_path / "run")  # no best recorded: latest
+    np.testing.assert_array_equal(_first_leaf(params), _first_leaf(written[30]))
+    with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint of step 15.*\[10, 20, 30\]"):
+        checkpoint.load_for_inference(tmp_path / "run", step=15)
+
+
+def _truncate_step(run_dir: Path, step: int) -> None:
+    files = [p for p in (run_dir / "checkpoints" / str(step) / "params").rglob("*")
+             if p.is_file() and p.stat().st_size > 64 and "/d/" in str(p)]
+    assert files
+    for p in files:
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's event loop
+def test_truncated_latest_falls_back_to_previous(tmp_path, debug_config):
+    written = write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10, 20))
+    _truncate_step(tmp_path / "run", 20)
+    with pytest.warns(UserWarning, match=r"step 20.*fell back to step 10"):
+        _, params, _ = checkpoint.load_for_inference(tmp_path / "run")
+    np.testing.assert_array_equal(_first_leaf(params), _first_leaf(written[10]))
+    _truncate_step(tmp_path / "run", 10)
+    with pytest.raises(checkpoint.CheckpointError, match="no readable checkpoint"):
+        checkpoint.load_for_inference(tmp_path / "run")
+
+
+def test_damaged_assets_fall_back(tmp_path, debug_config):
+    write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10, 20))
+    for p in (tmp_path / "run" / "checkpoints" / "20" / "assets").rglob("*"):
+        if p.is_file() and p.name != "commit_success.txt":
+            p.write_text("{ not json")
+    with pytest.warns(UserWarning, match="fell back to step 10"):
+        checkpoint.load_for_inference(tmp_path / "run")
+
+
+def test_checkpoint_of_another_variant_or_shape_is_refused(tmp_path, debug_config):
+    write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10,))
+    act = dataclasses.replace(debug_config, variant="act",
+                              model=dataclasses.replace(debug_config.model, effort_dim=0))
+    with pytest.raises(checkpoint.CheckpointError, match=r"'act_o_tau' vs config 'act'.*effort_dim: checkpoint 7 vs config 0"):
+        checkpoint.load_for_inference(tmp_path / "run", config=act)
+    wider = dataclasses.replace(debug_config, model=dataclasses.replace(debug_config.model, hidden_dim=64))
+    with pytest.raises(checkpoint.CheckpointError, match="model.hidden_dim: checkpoint 32 vs config 64"):
+        checkpoint.load_for_inference(tmp_path / "run", config=wider)
+    # Settings that don't change parameters are accepted.
+    bf16 = dataclasses.replace(debug_config, model=dataclasses.replace(debug_config.model, compute_dtype="bfloat16"))
+    checkpoint.load_for_inference(tmp_path / "run", config=bf16)
+
+
+def test_missing_run_folder(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoints/ folder"):
+        checkpoint.load_for_inference(tmp_path)
+
+
+def test_opt_state_round_trip_and_mismatch():
+    import optax
+
+    params = {"a": np.ones(3, np.float32), "backbone": {"w": np.ones((2, 2), np.float32)}}
+    opt = optax.adamw(1e-3).init(params)
+    flat = checkpoint.flatten_opt_state(opt)
+    back = checkpoint.unflatten_opt_state(opt, flat)
+    assert json.dumps(sorted(flat)) and type(back) is type(opt)
+    with pytest.raises(checkpoint.CheckpointError, match="optimizer state has"):
+        checkpoint.unflatten_opt_state(optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-3)).init(params),
+                                       {"00000": flat["00000"]})

@@ -1,0 +1,215 @@
+"""Training: overfitting, exact resume after SIGKILL, 2-device data parallelism, bad input (issue 3).
+
+Compiles are shared: in-process runs of the same step config reuse one compiled program
+(`actjax.train.compiled_steps`), and subprocesses share a persistent compilation cache.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actjax import checkpoint
+from actjax.config import get_config
+from actjax.dataset import DatasetError, DatasetMeta, EpisodeStore
+from actjax.dataset.synthetic import write_synthetic_dataset
+from actjax.train import RunError, RunOptions, parse_args, train
+
+REPO = Path(__file__).resolve().parents[2]
+# The training settings every test here uses, so they share one compiled train step.
+BATCH = 8
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "syn"
+    write_synthetic_dataset(path, 3, lengths=(30, 50), seed=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def jax_cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+def _config(dataset: Path, **train):
+    base = get_config("debug")
+    return dataclasses.replace(
+        base,
+        data=dataclasses.replace(base.data, path=str(dataset), val_fraction=0.0),
+        train=dataclasses.replace(base.train, batch_size=BATCH, **train),
+    )
+
+
+def _train_losses(run_dir: Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if r["split"] == "train"}
+
+
+def _env(jax_cache: Path, **extra) -> dict:
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=str(jax_cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_PLATFORMS="cpu", **extra)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+@pytest.mark.slow
+def test_debug_config_overfits_small_dataset(dataset, tmp_path):
+    cfg = _config(dataset, steps=300, log_every=20, val_every=150, ckpt_every=300)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, val_fraction=0.34))
+    run = train(cfg, RunOptions(run_dir=tmp_path / "run", progress=False))
+    losses = _train_losses(run)
+    first, last = losses[20], losses[300]
+    assert last * 10 <= first, (first, last)
+    assert (run / "loss.png").stat().st_size > 1000
+    best = json.loads((run / "best.json").read_text())
+    assert best["step"] in (150, 300)
+    # The best checkpoint loads for inference with the dataset's stats for this variant.
+    cfg2, params, stats = checkpoint.load_for_inference(run)
+    assert cfg2.variant == cfg.variant and "action" in stats and "effort" in stats
+    assert any("backbone" not in k for k in params)
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache):
+    steps = 400
+    args = ["--config", "debug", "--data.path", str(dataset), "--data.val-fraction", "0",
+            "--train.batch-size", str(BATCH), "--train.steps", str(steps), "--train.log-every", "1",
+            "--train.ckpt-every", "25", "--no-progress"]
+    run = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "actjax.train", "--run-dir", str(run), *args]
+    child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
+    deadline = time.time() + 300
+    while not (run / "checkpoints" / "50").exists():
+        assert child.poll() is None, child.stdout.read().decode()[-3000:]
+        assert time.time() < deadline, "no checkpoint within 300 s"
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    killed_at = max(_train_losses(run))
+    assert killed_at < steps, "the run finished before it could be killed"
+    resumed = subprocess.run(cmd + ["--resume"], env=_env(jax_cache), cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert "resuming" in resumed.stderr
+    # Reference: the same run uninterrupted, in this process.
+    ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=25),
+                RunOptions(run_dir=tmp_path / "ref", progress=False))
+    got, want = _train_losses(run), _train_losses(ref)
+    assert sorted(got) == list(range(1, steps + 1))
+    np.testing.assert_array_equal([got[s] for s in range(1, steps + 1)],
+                                  [want[s] for s in range(1, steps + 1)])
+
+
+TWO_DEVICE_SCRIPT = """
+import dataclasses, sys, jax, numpy as np
+from actjax import sharding
+from actjax.config import get_config
+from actjax.dataset import EpisodeStore, Sampler, dataset_stats, stats_for_config
+from actjax.train import build_model, compiled_steps, step_config
+from actjax.train_state import init_train_state
+assert jax.device_count() == int(sys.argv[2]), jax.devices()
+cfg = get_config("debug")
+cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=8))
+store = EpisodeStore.open(sys.argv[1])
+sampler = Sampler(store, cfg)
+mesh = sharding.make_mesh()
+rep = sharding.replicated(mesh)
+state = jax.device_put(init_train_state(cfg, build_model(cfg), stats_for_config(dataset_stats(store), cfg)), rep)
+step_fn, _ = compiled_steps(step_config(cfg), mesh)
+key = jax.random.PRNGKey(0)
+losses = []
+for s in range(3):
+    batch = sharding.to_global(sampler.batch(s, 8), mesh, 8)
+    if s == 0:
+        assert len(batch["action"].sharding.device_set) == jax.device_count()
+    state, m = step_fn(key, state, batch)
+    losses.append(float(m["loss"]))
+leaves = [np.asarray(x) for x in jax.tree.leaves(state.params)]
+np.savez(sys.argv[3], losses=np.array(losses), *leaves)
+"""
+
+
+@pytest.mark.slow
+def test_two_cpu_devices_match_one(dataset, tmp_path, jax_cache):
+    script = tmp_path / "dp.py"
+    script.write_text(TWO_DEVICE_SCRIPT)
+    out = {}
+    for n in (1, 2):
+        env = _env(jax_cache, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        res = subprocess.run([sys.executable, str(script), str(dataset), str(n), str(tmp_path / f"{n}.npz")],
+                             env=env, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-3000:]
+        out[n] = np.load(tmp_path / f"{n}.npz")
+    np.testing.assert_allclose(out[2]["losses"], out[1]["losses"], rtol=2e-5)
+    assert out[1]["losses"][2] != out[1]["losses"][0]  # it did train
+    for k in out[1].files:
+        np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-4, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- bad input
+
+
+def test_existing_run_dir_is_not_overwritten(dataset, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("precious\n")
+    with pytest.raises(RunError, match="--resume.*--overwrite"):
+        train(_config(dataset), RunOptions(run_dir=run))
+    assert (run / "metrics.jsonl").read_text() == "precious\n"
+    with pytest.raises(RunError, match="does not exist"):
+        train(_config(dataset), RunOptions(run_dir=tmp_path / "nope", resume=True))
+
+
+def test_dataset_that_does_not_fit_is_refused(tmp_path):
+    six = write_synthetic_dataset(tmp_path / "six", 2, lengths=(5, 6), joint_dim=6)
+    with pytest.raises(DatasetError, match="6 joints"):
+        train(_config(six.path), RunOptions(run_dir=tmp_path / "r1"))
+    EpisodeStore.create(tmp_path / "empty", DatasetMeta())
+    with pytest.raises(DatasetError, match="empty"):
+        train(_config(tmp_path / "empty"), RunOptions(run_dir=tmp_path / "r2"))
+    with pytest.raises(DatasetError, match="no actjax dataset"):
+        train(_config(tmp_path / "missing"), RunOptions(run_dir=tmp_path / "r3"))
+
+
+def test_resume_with_another_variant_is_refused(dataset, tmp_path):
+    """A run of the debug config (act_o_tau) given to --resume with an act config."""
+    from flax import nnx
+
+    from actjax.model import ACT
+    from actjax.normalize import NormStats
+
+    run = tmp_path / "run"
+    debug = get_config("debug")
+    pure = nnx.to_pure_dict(nnx.state(ACT(debug.model, rngs=nnx.Rngs(0))))
+    stats = NormStats({k: (np.zeros(7), np.ones(7)) for k in ("qpos", "effort", "action")})
+    manager = checkpoint.make_manager(run)
+    checkpoint.save(manager, 10, params=pure, assets=checkpoint.make_assets(debug, stats),
+                    train_state={"step": np.asarray(10), "rng": np.zeros(2, np.uint32), "opt_state": {}})
+    manager.close()
+    cfg = _config(dataset)
+    other = dataclasses.replace(cfg, variant="act", model=dataclasses.replace(cfg.model, effort_dim=0))
+    with pytest.raises(checkpoint.CheckpointError, match=r"variant: checkpoint 'act_o_tau' vs config 'act'"):
+        train(other, RunOptions(run_dir=run, resume=True))
+
+
+def test_cli_parses_config_and_overrides(tmp_path):
+    cfg, opts = parse_args(["--config", "aloha_solo_act", "--train.steps", "7", "--model.compute-dtype",
+                            "bfloat16", "--run-dir", str(tmp_path), "--overwrite"])
+    assert cfg.name == "aloha_solo_act" and cfg.train.steps == 7
+    assert cfg.model.compute_dtype == "bfloat16" and opts.overwrite and opts.run_dir == tmp_path
+    cfg, _ = parse_args([])
+    assert cfg.name == "debug"
+    with pytest.raises(KeyError, match="Did you mean"):
+        parse_args(["--config", "aloha_solo_act_o_ta"])

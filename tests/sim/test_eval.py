@@ -1,0 +1,233 @@
+"""sim.eval: the batched closed-loop evaluation program.
+
+MJX compiles cost 15-40 s each here (more under load), so every task gets ONE compiled program,
+shared through a session fixture: a controller that runs the scripted teleoperator in the loop
+for some episodes and plays a fixed action table for the others. The same program then scores
+the teleoperator, the replay of its leader commands, and a constant-action (broken) policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import sim  # noqa: F401  (XLA flag before jax initialises)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sim import eval as sim_eval
+from sim.tasks import TASKS
+from sim.tasks import make as make_task
+
+M = 6  # teleop episodes per task; the batch is 2*M (teleop | constant action)
+HOME = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.0], np.float32)  # arm folded up, clear of objects
+
+
+class TeleopOrTable:
+    """Teleop in the loop where params["use_teleop"], else the row of params["table"] (N, T, 7)."""
+
+    def __init__(self, task):
+        self.teleop = sim_eval.ScriptedController(task)
+        self.replay = sim_eval.ReplayController()
+
+    def init(self, batch_size):
+        raise TypeError("use init_from_states")
+
+    def init_from_states(self, states):
+        return self.teleop.init_from_states(states), self.replay.init(None)
+
+    def step(self, params, carry, obs):
+        tc, t = carry
+        tc, a_tel = self.teleop.step(None, tc, obs)
+        t, a_rep = self.replay.step(params["table"], t, obs)
+        return (tc, t), jnp.where(params["use_teleop"][:, None], a_tel, a_rep)
+
+
+@dataclasses.dataclass
+class TaskRuns:
+    teleop_success: np.ndarray  # (M,)
+    replay_success: np.ndarray  # (M,)
+    constant_success: np.ndarray  # (2M,)
+    metric_names: list[str]
+
+
+@pytest.fixture(scope="session")
+def task_runs():
+    """name -> TaskRuns, computed lazily: one compile per task, two runs of it."""
+    cache: dict[str, TaskRuns] = {}
+
+    def get(name: str) -> TaskRuns:
+        if name in cache:
+            return cache[name]
+        task = make_task(name)
+        T = task.episode_steps
+        fn = sim_eval.build_rollout(task, TeleopOrTable(task), T, record=("action",))
+        keys = sim_eval.eval_keys(seed=0, n=M)
+        keys2 = jnp.concatenate([keys, keys])
+        const = np.broadcast_to(HOME, (2 * M, T, 7)).copy()
+        # run 1: teleop on episodes 0..M-1, constant action on a copy of them
+        params = {"table": jnp.asarray(const),
+                  "use_teleop": jnp.asarray(np.arange(2 * M) < M)}
+        compiled = fn.lower(params, keys2).compile()
+        states, traces = compiled(params, keys2)
+        _, s1 = sim_eval.outcomes(task, states)
+        leader = np.asarray(traces["action"])[:M]
+        # run 2: replay the teleop's leader commands open loop (same reset keys), constant again
+        table = const.copy()
+        table[:M] = leader
+        params = {"table": jnp.asarray(table), "use_teleop": jnp.zeros(2 * M, bool)}
+        states, _ = compiled(params, keys2)
+        _, s2 = sim_eval.outcomes(task, states)
+        cache[name] = TaskRuns(s1["success"][:M], s2["success"][:M],
+                               np.concatenate([s1["success"][M:], s2["success"][M:]]),
+                               sorted(s1))
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_constant_action_scores_zero(task_runs, name):
+    runs = task_runs(name)
+    assert runs.constant_success.sum() == 0, f"{name}: a constant action succeeded"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_teleop_replay_scores_like_teleop(task_runs, name):
+    runs = task_runs(name)
+    k_tel, k_rep = int(runs.teleop_success.sum()), int(runs.replay_success.sum())
+    # the scripted teleoperator succeeds >= 95 % (issue 4); with M episodes allow one failure
+    assert k_tel >= M - 1, f"{name}: teleop succeeded in only {k_tel}/{M} evaluation episodes"
+    # same reset keys + deterministic physics: replaying its commands reproduces its episodes
+    assert abs(k_rep - k_tel) <= 1, f"{name}: replay {k_rep}/{M} vs teleop {k_tel}/{M}"
+    if name == "plug_insert":
+        assert {"success_1attempt", "success_2attempt"} <= set(runs.metric_names)
+
+
+def test_eval_seeds_are_disjoint_from_recording():
+    assert sim_eval.EVAL_SEED_OFFSET >= sim_eval.RECORD_SEED_LIMIT
+    a = np.asarray(jax.random.key_data(sim_eval.eval_keys(0, 4))) if hasattr(jax.random, "key_data") \
+        else np.asarray(sim_eval.eval_keys(0, 4))
+    b = np.asarray(sim_eval.eval_keys(1, 4))
+    assert not np.array_equal(a, b)
+    np.testing.assert_array_equal(np.asarray(sim_eval.eval_keys(0, 4)), a)  # reproducible
+    with pytest.raises(ValueError, match="seed"):
+        sim_eval.eval_keys(-1, 4)
+
+
+# ------------------------------------------------------------------------ policy in the loop
+def _tiny_config(cameras=()):
+    from actjax.config import state_only
+
+    cfg = state_only("foam_stop", "act_o_tau", env_state_dim=3,
+                     model=dict(hidden_dim=32, ff_dim=64, n_heads=2, n_encoder_layers=1,
+                                n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=8,
+                                chunk=8, dropout=0.0, image_size=(64, 64)),
+                     runtime=dict(temporal_ensemble=True, ensemble_k=0.01))
+    if cameras:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, camera_names=cameras))
+    return cfg
+
+
+def _near_home_stats(cfg):
+    """Stats that keep a random policy's actions within ~0.05 rad of the folded-up pose."""
+    from actjax.normalize import NormStats
+
+    z, o = np.zeros(7), np.ones(7)
+    return NormStats({"qpos": (HOME, o), "effort": (z, o * 5), "env_state": (np.zeros(3), np.ones(3)),
+                      "action": (HOME, o * 0.05)})
+
+
+def _save_run(tmp_path, cfg, stats, name="run", random=True):
+    """A run folder with one checkpoint; random init, or zeros (cheap for big camera models)."""
+    from flax import nnx
+
+    from actjax import checkpoint
+    from actjax.model import ACT, abstract_model
+
+    run = tmp_path / name
+    if random:
+        params = nnx.to_pure_dict(nnx.state(ACT(cfg.model, rngs=nnx.Rngs(0))))
+    else:
+        params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype),
+                              nnx.to_pure_dict(abstract_model(cfg.model)[1]))
+    mgr = checkpoint.make_manager(run)
+    checkpoint.save(mgr, 1, params=params, train_state={"step": np.int32(1)},
+                    assets=checkpoint.make_assets(cfg, stats))
+    mgr.close()
+    return run
+
+
+def _reference_ensemble(chunks: np.ndarray, k: float) -> np.ndarray:
+    """ACT's temporal ensembling as in the original implementation (all_time_actions buffer).
+
+    chunks: (T, B, chunk, A) predictions made at each step. Weight exp(-k*i), i = 0 oldest."""
+    T, B, K, A = chunks.shape
+    buf = np.zeros((T, T + K, B, A))
+    have = np.zeros((T, T + K), bool)
+    out = np.zeros((T, B, A))
+    for t in range(T):
+        buf[t, t:t + K] = np.moveaxis(chunks[t], 1, 0)
+        have[t, t:t + K] = True
+        cand = buf[have[:, t], t]  # oldest first
+        w = np.exp(-k * np.arange(len(cand)))
+        w /= w.sum()
+        out[t] = (w[:, None, None] * cand).sum(0)
+    return out
+
+
+@pytest.mark.slow
+def test_in_scan_temporal_ensembling_equals_runtime(tmp_path):
+    from actjax.policy import Policy
+
+    cfg = _tiny_config()
+    stats = _near_home_stats(cfg)
+    run = _save_run(tmp_path, cfg, stats)
+    policy, task_name, _, _ = sim_eval.load_checked(run)
+    assert task_name == "foam_stop"
+    task = make_task("foam_stop", episode_seconds=0.5)  # 25 steps: long enough to fill the buffer
+    res = sim_eval.evaluate_controller(
+        task, policy.controller(), policy.params, episodes=3, seed=5, variant="act_o_tau",
+        obs_keys=sim_eval.obs_keys_for(cfg), record=("action", "qpos", "effort", "env_state"),
+        show_progress=False)
+    tr = res.traces
+    T = tr["action"].shape[1]
+    assert T == task.episode_steps and np.isfinite(tr["action"]).all()
+    runtime = Policy.load(run)
+    chunks = np.stack([runtime.infer_chunk({k: tr[k][:, t] for k in ("qpos", "effort", "env_state")})
+                       for t in range(T)])
+    want = np.moveaxis(_reference_ensemble(chunks, cfg.runtime.ensemble_k), 0, 1)
+    np.testing.assert_allclose(tr["action"], want, atol=2e-5, rtol=1e-5)
+    # ensembling really averages: after the first step the action differs from the newest chunk's head
+    assert np.abs(tr["action"][:, 5] - chunks[5][:, 0]).max() > 1e-6
+    assert res.rollouts.force_x is not None and res.rollouts.force_x.shape == (3, T)
+
+
+def test_camera_checkpoint_on_state_only_task_is_refused(tmp_path):
+    cfg = dataclasses.replace(_tiny_config(cameras=("cam_high",)), name="foam_stop_cam_act_o_tau")
+    run = _save_run(tmp_path, cfg, _near_home_stats(cfg), name="cam", random=False)
+    with pytest.raises(sim_eval.EvalError, match=r"reads cameras \['cam_high'\].*state-only"):
+        sim_eval.evaluate_checkpoint(run, task="foam_stop", episodes=2, show_progress=False)
+
+
+def test_other_task_env_state_is_refused():
+    cfg = dataclasses.replace(_tiny_config(), model=dataclasses.replace(_tiny_config().model,
+                                                                        env_state_dim=5))
+    with pytest.raises(sim_eval.EvalError, match="env_state of 5 values"):
+        sim_eval.check_compatible(cfg, "foam_stop", TASKS["foam_stop"])
+
+
+def test_resolve_run_latest_and_missing(tmp_path):
+    with pytest.raises(sim_eval.EvalError, match="no run folders"):
+        sim_eval.resolve_run("latest", runs_root=tmp_path)
+    for i, name in enumerate(["a-1", "b-2"]):
+        (tmp_path / name / "checkpoints").mkdir(parents=True)
+        import os
+        os.utime(tmp_path / name / "checkpoints", (1000 + i, 1000 + i))
+    assert sim_eval.resolve_run("latest", runs_root=tmp_path).name == "b-2"
+    with pytest.raises(sim_eval.EvalError, match="does not exist"):
+        sim_eval.resolve_run(tmp_path / "nope")
