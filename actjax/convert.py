@@ -62,9 +62,12 @@ def read_tensors(path: str | Path) -> dict[str, np.ndarray]:
             raise ConversionError(f"{path}: not a readable safetensors file ({e})") from e
     if path.suffix in (".ckpt", ".pth", ".pt", ".bin"):
         return _read_torch_pickle(path)
+    if path.suffix == ".npz":  # e.g. np.savez(f, **{k: v.numpy() for k, v in sd.items()})
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
     raise ConversionError(
-        f"{path}: unknown weights format {path.suffix!r}; expected .safetensors, or a torch "
-        "state_dict saved as .ckpt/.pth/.pt"
+        f"{path}: unknown weights format {path.suffix!r}; expected .safetensors, .npz, or a "
+        "torch state_dict saved as .ckpt/.pth/.pt"
     )
 
 
@@ -88,7 +91,9 @@ def _read_torch_pickle(path: Path) -> dict[str, np.ndarray]:
         if isinstance(obj, Mapping) and isinstance(obj.get(key), Mapping):
             obj = obj[key]
     if not isinstance(obj, Mapping):
-        raise ConversionError(f"{path}: expected a state_dict (name -> tensor), got {type(obj).__name__}")
+        raise ConversionError(
+            f"{path}: expected a state_dict (name -> tensor), got {type(obj).__name__}"
+        )
     out = {}
     for name, t in obj.items():
         if not isinstance(t, torch.Tensor):
@@ -371,10 +376,14 @@ def canonical_to_params(canon: Mapping[str, np.ndarray]) -> dict[tuple, np.ndarr
         path = _path(name)
         module, leaf = path[:-1], path[-1]
         if leaf == "in_proj_weight":  # fused (3D, D): rows are q, k, v
-            for part, w in zip(("q_proj", "k_proj", "v_proj"), np.split(value, 3, axis=0), strict=True):
+            for part, w in zip(
+                ("q_proj", "k_proj", "v_proj"), np.split(value, 3, axis=0), strict=True
+            ):
                 _linear((*module, part), w, out)
         elif leaf == "in_proj_bias":
-            for part, b in zip(("q_proj", "k_proj", "v_proj"), np.split(value, 3, axis=0), strict=True):
+            for part, b in zip(
+                ("q_proj", "k_proj", "v_proj"), np.split(value, 3, axis=0), strict=True
+            ):
                 out[(*module, part, "bias")] = b
         elif module and module[0] in _EMBEDDINGS:
             out[(*module, "embedding")] = value
@@ -386,7 +395,9 @@ def canonical_to_params(canon: Mapping[str, np.ndarray]) -> dict[tuple, np.ndarr
             out[(*module, "scale" if leaf == "weight" else leaf)] = value
         elif leaf == "weight":
             if value.ndim != 2:
-                raise ConversionError(f"{name} has shape {value.shape}; expected a Linear (out, in)")
+                raise ConversionError(
+                    f"{name} has shape {value.shape}; expected a Linear (out, in)"
+                )
             _linear(module, value, out)
         else:
             out[path] = value
@@ -401,15 +412,21 @@ _LEROBOT_KEYS = {  # LeRobot feature -> actjax NormStats key
     "observation.environment_state": "env_state",
     "action": "action",
 }
-_MODE_BOUNDS = {"MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}
+_MODE_BOUNDS = {
+    "MIN_MAX": ("min", "max"),
+    "QUANTILES": ("q01", "q99"),
+    "QUANTILE10": ("q10", "q90"),
+}
 
 
 def _feature_type(key: str) -> str:
     if key.startswith("observation.image"):
         return "VISUAL"
-    return {"observation.state": "STATE", "observation.environment_state": "ENV", "action": "ACTION"}.get(
-        key, "OTHER"
-    )
+    return {
+        "observation.state": "STATE",
+        "observation.environment_state": "ENV",
+        "action": "ACTION",
+    }.get(key, "OTHER")
 
 
 def _lerobot_features(cfg: Mapping) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -428,30 +445,49 @@ def _lerobot_norm_modes(cfg: Mapping, features: Mapping) -> dict[str, str]:
     if "normalization_mapping" in cfg:
         by_type = {k.upper(): v.upper() for k, v in cfg["normalization_mapping"].items()}
         return {k: by_type.get(t, "IDENTITY") for k, (t, _) in features.items()}
-    by_key = {**cfg.get("input_normalization_modes", {}), **cfg.get("output_normalization_modes", {})}
+    by_key = {
+        **cfg.get("input_normalization_modes", {}),
+        **cfg.get("output_normalization_modes", {}),
+    }
     return {k: by_key.get(k, "identity").upper() for k in features}
 
 
 def _read_lerobot_stats(
     folder: Path, tensors: Mapping[str, np.ndarray], features: Mapping
-) -> dict[str, dict[str, np.ndarray]]:
-    """feature -> {stat: array}: processor files (LeRobot >= 0.4) or in-model buffers (older)."""
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str]]:
+    """(feature -> {stat: array}, feature type -> mode of the saved normaliser steps).
+
+    Processor files (LeRobot >= 0.4) win, since they are what LeRobot runs at inference; older
+    policies keep Normalize buffers inside model.safetensors (and no step modes).
+    """
     from safetensors.numpy import load_file
 
     stats: dict[str, dict[str, np.ndarray]] = {}
-    for pipeline, step_name in (("policy_preprocessor", "normalizer_processor"),
-                                ("policy_postprocessor", "unnormalizer_processor")):
+    step_modes: dict[str, str] = {}
+    for pipeline, step_name in (
+        ("policy_preprocessor", "normalizer_processor"),
+        ("policy_postprocessor", "unnormalizer_processor"),
+    ):
         spec_file = folder / f"{pipeline}.json"
         if not spec_file.is_file():
             continue
         for step in json.loads(spec_file.read_text()).get("steps", []):
-            if step.get("registry_name") != step_name or not step.get("state_file"):
+            if step.get("registry_name") != step_name:
+                continue
+            # The normaliser serves the inputs, the unnormaliser the action output.
+            norm_map = step.get("config", {}).get("norm_map", {})
+            for k, v in norm_map.items():
+                if (k.upper() == "ACTION") == (step_name == "unnormalizer_processor"):
+                    step_modes[k.upper()] = v.upper()
+                else:
+                    step_modes.setdefault(k.upper(), v.upper())
+            if not step.get("state_file"):
                 continue
             for flat_key, v in load_file(str(folder / step["state_file"])).items():
                 key, stat = flat_key.rsplit(".", 1)
                 stats.setdefault(key, {})[stat] = np.asarray(v, np.float32)
-    if stats:
-        return stats
+    if stats or step_modes:
+        return stats, step_modes
     # Older policies keep Normalize modules inside: normalize_inputs.buffer_observation_state.mean
     for key in features:
         buf = "buffer_" + key.replace(".", "_")
@@ -459,15 +495,19 @@ def _read_lerobot_stats(
             for name, v in tensors.items():
                 if name.startswith(f"{module}{buf}."):
                     stats.setdefault(key, {})[name.rsplit(".", 1)[1]] = np.asarray(v, np.float32)
-    return stats
+    return stats, step_modes
 
 
-def _affine_stats(key: str, mode: str, stats: Mapping[str, np.ndarray] | None, dim: int, notes: list[str]):
+def _affine_stats(
+    key: str, mode: str, stats: Mapping[str, np.ndarray] | None, dim: int, notes: list[str]
+):
     """(mean, std) such that (x - mean) / std equals LeRobot's normalisation for `mode`."""
     if mode == "IDENTITY":
         return np.zeros(dim, np.float32), np.ones(dim, np.float32)
     if not stats:
-        notes.append(f"{key}: mode {mode} but no stats saved; LeRobot then passes it through unchanged")
+        notes.append(
+            f"{key}: mode {mode} but no stats saved; LeRobot then passes it through unchanged"
+        )
         return np.zeros(dim, np.float32), np.ones(dim, np.float32)
     if mode == "MEAN_STD":
         mean, std = stats["mean"], stats["std"]
@@ -541,7 +581,9 @@ def _build_params(canon: Mapping[str, np.ndarray], model_cfg, notes: list[str]) 
     converted = canonical_to_params(canon)
     _, abstract = abstract_model(model_cfg)
     expected = _flatten(nnx.to_pure_dict(abstract))
-    missing_vae = [p for p in expected if p not in converted and str(p[0]).startswith("vae_encoder")]
+    missing_vae = [
+        p for p in expected if p not in converted and str(p[0]).startswith("vae_encoder")
+    ]
     if missing_vae and not any(str(p[0]).startswith("vae_encoder") for p in converted):
         # A LeRobot policy trained with use_vae=False: inference (z = 0) never reads the CVAE
         # encoder, so fresh weights keep the tree complete without changing the output.
@@ -550,8 +592,10 @@ def _build_params(canon: Mapping[str, np.ndarray], model_cfg, notes: list[str]) 
         fresh = _flatten(nnx.to_pure_dict(nnx.state(ACT(model_cfg, rngs=nnx.Rngs(0)))))
         for p in missing_vae:
             converted[p] = np.asarray(fresh[p])
-        notes.append("no CVAE encoder in the checkpoint (use_vae=False): filled with fresh weights, "
-                     "unused at inference; fine-tuning would train it from scratch")
+        notes.append(
+            "no CVAE encoder in the checkpoint (use_vae=False): filled with fresh weights, "
+            "unused at inference; fine-tuning would train it from scratch"
+        )
     _check_against(converted, expected, "checkpoint")
     return _unflatten({p: np.asarray(v, np.float32) for p, v in converted.items()})
 
@@ -567,10 +611,18 @@ def _make_config(name: str, variant: str, model_fields: dict, train=None, runtim
         )
     try:
         model = ModelConfig(**model_fields)
-        return Config(name=name, variant=v, model=model, data=DataConfig(path=None),
-                      train=train or TrainConfig(), runtime=runtime or RuntimeConfig())
+        return Config(
+            name=name,
+            variant=v,
+            model=model,
+            data=DataConfig(path=None),
+            train=train or TrainConfig(),
+            runtime=runtime or RuntimeConfig(),
+        )
     except ValueError as e:
-        raise ConversionError(f"the checkpoint's dimensions make no valid actjax config: {e}") from e
+        raise ConversionError(
+            f"the checkpoint's dimensions make no valid actjax config: {e}"
+        ) from e
 
 
 def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "act") -> Converted:
@@ -584,9 +636,15 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
         raise FileNotFoundError(f"{folder}: no config.json next to {weights.name}")
     cfg = json.loads(cfg_file.read_text())
     if cfg.get("type", "act") != "act":
-        raise ConversionError(f"{cfg_file}: policy type {cfg.get('type')!r}; only LeRobot 'act' converts")
-    for key, want in (("vision_backbone", "resnet18"), ("feedforward_activation", "relu"),
-                      ("replace_final_stride_with_dilation", False), ("n_obs_steps", 1)):
+        raise ConversionError(
+            f"{cfg_file}: policy type {cfg.get('type')!r}; only LeRobot 'act' converts"
+        )
+    for key, want in (
+        ("vision_backbone", "resnet18"),
+        ("feedforward_activation", "relu"),
+        ("replace_final_stride_with_dilation", False),
+        ("n_obs_steps", 1),
+    ):
         if cfg.get(key, want) != want:
             raise ConversionError(f"{cfg_file}: {key}={cfg[key]!r}; actjax supports only {want!r}")
 
@@ -594,8 +652,13 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     canon = canonical_from_lerobot(tensors)
     notes: list[str] = []
     fields = infer_model_fields(canon)
-    for ours, theirs in (("hidden_dim", "dim_model"), ("chunk", "chunk_size"), ("ff_dim", "dim_feedforward"),
-                         ("pre_norm", "pre_norm"), ("n_decoder_layers", "n_decoder_layers")):
+    for ours, theirs in (
+        ("hidden_dim", "dim_model"),
+        ("chunk", "chunk_size"),
+        ("ff_dim", "dim_feedforward"),
+        ("pre_norm", "pre_norm"),
+        ("n_decoder_layers", "n_decoder_layers"),
+    ):
         if theirs in cfg and cfg[theirs] != fields[ours]:
             raise ConversionError(
                 f"config.json says {theirs}={cfg[theirs]} but the weights have {ours}={fields[ours]}"
@@ -607,16 +670,22 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
         raise ConversionError("the policy has no observation.state input; actjax always reads qpos")
     cams = [k for k, (t, _) in features.items() if t == "VISUAL"]
     if bool(cams) != ("backbone.conv1.weight" in canon):
-        raise ConversionError(f"config.json lists cameras {cams} but the weights "
-                              f"{'lack' if cams else 'have'} a ResNet backbone")
+        raise ConversionError(
+            f"config.json lists cameras {cams} but the weights "
+            f"{'lack' if cams else 'have'} a ResNet backbone"
+        )
     sizes = {features[k][1][1:] for k in cams}
     if len(sizes) > 1:
-        raise ConversionError(f"cameras have different sizes {sorted(sizes)}; actjax needs one image_size")
+        raise ConversionError(
+            f"cameras have different sizes {sorted(sizes)}; actjax needs one image_size"
+        )
 
     fields.update(
         n_heads=int(cfg.get("n_heads", 8)),
         dropout=float(cfg.get("dropout", 0.1)),
-        camera_names=tuple(k.removeprefix("observation.images.").removeprefix("observation.") for k in cams),
+        camera_names=tuple(
+            k.removeprefix("observation.images.").removeprefix("observation.") for k in cams
+        ),
         image_size=tuple(int(s) for s in sizes.pop()) if sizes else (480, 640),
         # LeRobot runs every decoder layer; with one layer this is also the original's "first".
         decoder_output="first" if fields["n_decoder_layers"] == 1 else "last",
@@ -625,7 +694,9 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     runtime = RuntimeConfig(
         temporal_ensemble=coeff is not None,
         ensemble_k=float(coeff) if coeff is not None else 0.01,
-        n_action_steps=None if coeff is not None else int(cfg.get("n_action_steps", fields["chunk"])),
+        n_action_steps=None
+        if coeff is not None
+        else int(cfg.get("n_action_steps", fields["chunk"])),
     )
     train = TrainConfig(
         lr=float(cfg.get("optimizer_lr", 1e-5)),
@@ -635,7 +706,15 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     )
     config = _make_config(name or f"lerobot_{folder.name}", variant, fields, train, runtime)
 
-    raw_stats = _read_lerobot_stats(folder, tensors, features)
+    raw_stats, step_modes = _read_lerobot_stats(folder, tensors, features)
+    if step_modes:
+        modes = {k: step_modes.get(t, "IDENTITY") for k, (t, _) in features.items()}
+    if not raw_stats and any(m != "IDENTITY" for m in modes.values()):
+        raise ConversionError(
+            f"{folder}: no normalisation stats (no policy_preprocessor.json / "
+            "policy_postprocessor.json with their .safetensors, no normalize_inputs.* buffers); "
+            "copy the processor files saved with the checkpoint next to model.safetensors"
+        )
     for k in cams:
         _check_image_stats(k, modes[k], raw_stats.get(k))
     stats = {}
@@ -674,8 +753,12 @@ def read_original_stats(path: str | Path):
         raise ConversionError(f"{path} lacks {missing} (has {sorted(raw)}); " + ORIGINAL_STATS_HINT)
     arr = {k: np.asarray(raw[k], np.float32).reshape(-1) for k in need}
     # The original already clipped std to >= 1e-2 (and normalises by it): same floor here.
-    return NormStats({"qpos": (arr["qpos_mean"], arr["qpos_std"]),
-                      "action": (arr["action_mean"], arr["action_std"])})
+    return NormStats(
+        {
+            "qpos": (arr["qpos_mean"], arr["qpos_std"]),
+            "action": (arr["action_mean"], arr["action_std"]),
+        }
+    )
 
 
 def from_original(
@@ -696,7 +779,9 @@ def from_original(
     notes: list[str] = []
     fields = infer_model_fields(canon)
     if "backbone.conv1.weight" not in canon:
-        raise ConversionError(f"{ckpt}: no ResNet18 backbone (backbones.0.0.body.*) in this checkpoint")
+        raise ConversionError(
+            f"{ckpt}: no ResNet18 backbone (backbones.0.0.body.*) in this checkpoint"
+        )
     if not camera_names:
         raise ConversionError(
             "the original ACT checkpoint does not record its cameras: pass --camera-names in the "
@@ -710,10 +795,14 @@ def from_original(
         decoder_output="first",
     )
     if fields["n_decoder_layers"] > 1:
-        notes.append(f"decoder_output='first': layers 2..{fields['n_decoder_layers']} are kept but, "
-                     "as in the original, do not affect the output")
+        notes.append(
+            f"decoder_output='first': layers 2..{fields['n_decoder_layers']} are kept but, "
+            "as in the original, do not affect the output"
+        )
     norm = read_original_stats(stats)
-    config = _make_config(name or f"original_{Path(ckpt).stem}", variant, fields, TrainConfig(lr=1e-5))
+    config = _make_config(
+        name or f"original_{Path(ckpt).stem}", variant, fields, TrainConfig(lr=1e-5)
+    )
     norm.check(config.model)
     params = _build_params(canon, config.model, notes)
     return Converted(config, params, norm, f"original ACT {ckpt}", notes)
@@ -736,7 +825,8 @@ def save_converted(converted: Converted, out_dir: str | Path) -> Path:
     manager = checkpoint.make_manager(out, keep=1)
     try:
         checkpoint.save(
-            manager, 0,
+            manager,
+            0,
             params=converted.params,
             # No optimizer state: a converted policy starts fine-tuning with a fresh optimizer.
             train_state={"step": np.asarray(0, np.int64)},
@@ -744,7 +834,9 @@ def save_converted(converted: Converted, out_dir: str | Path) -> Path:
         )
     finally:
         manager.close()
-    (out / SOURCE_FILE).write_text(json.dumps({"source": converted.source, "notes": converted.notes}, indent=2))
+    (out / SOURCE_FILE).write_text(
+        json.dumps({"source": converted.source, "notes": converted.notes}, indent=2)
+    )
     return out
 
 
@@ -753,23 +845,37 @@ def _csv(s: str) -> tuple[str, ...]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m actjax.convert", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m actjax.convert", description=__doc__.split("\n\n")[0]
+    )
     sub = p.add_subparsers(dest="source", required=True)
-    lr = sub.add_parser("lerobot", help="a LeRobot ACTPolicy folder (config.json + model.safetensors)")
+    lr = sub.add_parser(
+        "lerobot", help="a LeRobot ACTPolicy folder (config.json + model.safetensors)"
+    )
     lr.add_argument("path", type=Path, help="checkpoint folder (or its model.safetensors)")
     lr.add_argument("out", type=Path, help="new actjax run folder")
     og = sub.add_parser("original", help="an original-ACT policy state_dict (policy_best.ckpt)")
     og.add_argument("ckpt", type=Path, help=".ckpt/.pth (needs torch) or .safetensors")
     og.add_argument("out", type=Path, help="new actjax run folder")
-    og.add_argument("--stats", type=Path, required=True,
-                    help="dataset_stats as .json/.npz (convert the .pkl once, see --help-stats)")
-    og.add_argument("--camera-names", type=_csv, required=True, help="comma-separated, training order")
+    og.add_argument(
+        "--stats",
+        type=Path,
+        required=True,
+        help="dataset_stats as .json/.npz (convert the .pkl once, see --help-stats)",
+    )
+    og.add_argument(
+        "--camera-names", type=_csv, required=True, help="comma-separated, training order"
+    )
     og.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
     og.add_argument("--n-heads", type=int, default=8, help="the original's --nheads (default 8)")
     for q in (lr, og):
         q.add_argument("--name", default=None, help="config name stored in the checkpoint")
-        q.add_argument("--variant", default="act", choices=("act", "act_o"),
-                       help="act: targets are leader joints; act_o: future follower joints")
+        q.add_argument(
+            "--variant",
+            default="act",
+            choices=("act", "act_o"),
+            help="act: targets are leader joints; act_o: future follower joints",
+        )
     bb = sub.add_parser("backbone", help="torchvision resnet18 .pth -> .safetensors (needs torch)")
     bb.add_argument("src", type=Path)
     bb.add_argument("out", type=Path)
@@ -782,26 +888,40 @@ def main(argv: list[str] | None = None) -> None:
         if args.source == "backbone":
             from safetensors.numpy import save_file
 
-            sd = {k: v for k, v in read_tensors(args.src).items() if not k.endswith("num_batches_tracked")}
+            sd = {
+                k: v
+                for k, v in read_tensors(args.src).items()
+                if not k.endswith("num_batches_tracked")
+            }
             torchvision_to_trunk(sd)  # validates it is a resnet18
             save_file(sd, str(args.out))
-            print(f"wrote {args.out} ({len(sd)} tensors); set model.backbone_weights={str(args.out)!r}")
+            print(
+                f"wrote {args.out} ({len(sd)} tensors); set model.backbone_weights={str(args.out)!r}"
+            )
             return
         if args.source == "lerobot":
             conv = from_lerobot(args.path, name=args.name, variant=args.variant)
         else:
-            conv = from_original(args.ckpt, args.stats, camera_names=args.camera_names,
-                                 image_size=tuple(args.image_size), n_heads=args.n_heads,
-                                 name=args.name, variant=args.variant)
+            conv = from_original(
+                args.ckpt,
+                args.stats,
+                camera_names=args.camera_names,
+                image_size=tuple(args.image_size),
+                n_heads=args.n_heads,
+                name=args.name,
+                variant=args.variant,
+            )
         out = save_converted(conv, args.out)
     except (ConversionError, FileNotFoundError, FileExistsError, ImportError) as e:
         raise SystemExit(f"actjax.convert: {e}") from None
     m = conv.config.model
     print(f"converted {conv.source} -> {out}")
-    print(f"  config {conv.config.name!r}: hidden {m.hidden_dim}, heads {m.n_heads}, chunk {m.chunk}, "
-          f"layers enc {m.n_encoder_layers} / dec {m.n_decoder_layers} ({m.decoder_output}) / "
-          f"vae {m.n_vae_encoder_layers}, joints {m.joint_dim}, actions {m.action_dim}, "
-          f"env_state {m.env_state_dim}, cameras {list(m.camera_names)} at {m.image_size}")
+    print(
+        f"  config {conv.config.name!r}: hidden {m.hidden_dim}, heads {m.n_heads}, chunk {m.chunk}, "
+        f"layers enc {m.n_encoder_layers} / dec {m.n_decoder_layers} ({m.decoder_output}) / "
+        f"vae {m.n_vae_encoder_layers}, joints {m.joint_dim}, actions {m.action_dim}, "
+        f"env_state {m.env_state_dim}, cameras {list(m.camera_names)} at {m.image_size}"
+    )
     for note in conv.notes:
         print(f"  note: {note}")
     print(f"  load with: Policy.load({str(out)!r})")

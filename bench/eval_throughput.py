@@ -30,7 +30,7 @@ import jax  # noqa: E402
 
 def loadavg() -> str:
     try:
-        return Path("/proc/loadavg").read_text().split(" ")[0:3].__str__()
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "n/a"
 

@@ -160,7 +160,7 @@ class DynamixelBus:
 
     # -- unicast helpers (they return a status, unlike sync writes) ------------------------
 
-    def write(self, dxl_id: int, item: ct.Item, value: int, retries: int = 3) -> int:
+    def write(self, dxl_id: int, item: ct.Item, value: int, retries: int = 5) -> int:
         """Unicast write; returns the servo's error byte; raises after `retries` comm failures."""
         fn = {1: self.ph.write1ByteTxRx, 2: self.ph.write2ByteTxRx, 4: self.ph.write4ByteTxRx}[item.size]
         raw = value & ((1 << (8 * item.size)) - 1)
@@ -168,6 +168,7 @@ class DynamixelBus:
             result, error = fn(self.port, dxl_id, item.address, raw)
             if result == sdk.COMM_SUCCESS:
                 return error
+            time.sleep(0.01)  # let a late reply drain before retrying
         raise BusError(f"{self.arm.name}: servo {dxl_id} ({self.arm.servo(dxl_id).name}) did not acknowledge a "
                        f"write to address {item.address}: {self._comm(result)}. Check its cable and power.")
 
@@ -177,12 +178,13 @@ class DynamixelBus:
             raise BusError(f"{self.arm.name}: servo {dxl_id} refused {value} at address {item.address} "
                            f"(error {error & 0x7F}: {self.ph.getRxPacketError(error)})")
 
-    def read(self, dxl_id: int, item: ct.Item, retries: int = 3) -> int:
+    def read(self, dxl_id: int, item: ct.Item, retries: int = 5) -> int:
         fn = {1: self.ph.read1ByteTxRx, 2: self.ph.read2ByteTxRx, 4: self.ph.read4ByteTxRx}[item.size]
         for _ in range(retries):
             value, result, _ = fn(self.port, dxl_id, item.address)
             if result == sdk.COMM_SUCCESS:
                 return units.to_signed(value, item.size) if item.signed else value
+            time.sleep(0.01)
         raise BusError(f"{self.arm.name}: servo {dxl_id} ({self.arm.servo(dxl_id).name}) does not answer reads: "
                        f"{self._comm(result)}. Check its cable, power and ID.")
 

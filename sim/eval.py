@@ -86,24 +86,22 @@ class ReplayController:
 
 
 # Traces the rollout can record per control step, each (T, N, ...) inside the scan.
-TRACE_KEYS = ("action", "qpos", "effort", "env_state", "force_x")
+TRACE_KEYS = ("action", "qpos", "effort", "env_state")
 
 
 def build_rollout(task, controller: Controller, n_steps: int, *, obs_keys: Sequence[str] | None = None,
-                  record: Sequence[str] = (), force_x_fn: Callable | None = None,
+                  record: Sequence[str] = (),
                   progress: Callable[[int], None] | None = None, progress_every: int = 25):
     """The jitted evaluation program `rollout(params, keys) -> (final_state, traces)`.
 
     `obs_keys` limits what the controller sees to the keys the policy reads (None: everything).
-    `record` picks traces from TRACE_KEYS; they come back batch-major, (N, T, ...).
-    `force_x_fn(state_batch) -> (N,)` computes the end-effector Fₓ proxy, needed for "force_x".
+    `record` picks traces from TRACE_KEYS; they come back batch-major, (N, T, ...): the action
+    taken at step t and the observation it was computed from.
     `progress(t)` is called from the host every `progress_every` control steps.
     """
     unknown = set(record) - set(TRACE_KEYS)
     if unknown:
         raise ValueError(f"unknown trace(s) {sorted(unknown)}; choose from {TRACE_KEYS}")
-    if "force_x" in record and force_x_fn is None:
-        raise ValueError("recording 'force_x' needs force_x_fn (the task's wrench proxy)")
     reset = jax.vmap(task.reset)
     step = jax.vmap(task.step)
 
@@ -129,8 +127,6 @@ def build_rollout(task, controller: Controller, n_steps: int, *, obs_keys: Seque
             for k in ("qpos", "effort", "env_state"):
                 if k in record:  # the observation the controller saw at this step
                     trace[k] = seen[k]
-            if "force_x" in record:
-                trace["force_x"] = force_x_fn(states)
             if progress is not None:
                 jax.lax.cond((t + 1) % progress_every == 0,
                              lambda: jax.debug.callback(progress, t + 1), lambda: None)
@@ -237,11 +233,31 @@ def mode_label(task, labels: dict) -> str:
     return task.mode_names[int(v)] if isinstance(v, int | np.integer) else str(v)
 
 
-def force_x_fn_for(task):
-    """Batched end-effector Fₓ proxy of the follower (sim.wrench), or None for tasks without it."""
-    from sim.wrench import ee_force_x
+def ee_force_x(qpos, effort, model=None) -> np.ndarray:
+    """Fₓ of the end-effector wrench proxy in the TCP frame (x = tool axis), per step, N.
 
-    return jax.vmap(lambda s: ee_force_x(task, s))
+    The wrench is sim.wrench.episode_wrench's (world frame, what the tool exerts on the
+    environment, from follower qpos and effort), rotated into the TCP site frame; with the tool
+    pointing down, pressing on an object gives Fₓ > 0. Demonstrations and rollouts both go
+    through this function, so their curves are comparable. qpos/effort: (T, 7) or (N, T, 7)."""
+    import mujoco
+
+    from sim import robot as robot_lib
+    from sim.wrench import episode_wrench
+
+    qpos, effort = np.asarray(qpos), np.asarray(effort)
+    if qpos.ndim == 3:
+        return np.stack([ee_force_x(q, e, model) for q, e in zip(qpos, effort, strict=True)])
+    m = robot_lib.load_model() if model is None else model
+    rb = robot_lib.Robot.from_model(m)
+    force = episode_wrench(qpos, effort, m)[:, :3]
+    d = mujoco.MjData(m)
+    out = np.empty(len(qpos), np.float32)
+    for t in range(len(qpos)):
+        d.qpos[:] = np.asarray(rb.full_qpos(m.qpos0, qpos[t].astype(np.float32)))
+        mujoco.mj_kinematics(m, d)
+        out[t] = d.site_xmat[rb.tcp_site].reshape(3, 3)[:, 0] @ force[t]
+    return out
 
 
 # Compiled evaluation programs by signature (task, model/runtime config, N, traces): the policy's
@@ -260,20 +276,23 @@ def evaluate_controller(task, controller: Controller, params, *, episodes: int, 
                         variant: str, obs_keys=None, record: Sequence[str] = (),
                         n_steps: int | None = None, show_progress: bool = True,
                         train_seed: int | None = None, extra: dict | None = None,
-                        cache_key: Any = None) -> EvalResult:
+                        cache_key: Any = None, force_x: bool | None = None) -> EvalResult:
     """Run `episodes` closed-loop episodes of `controller` on `task` as one jitted program.
 
     `task` is a sim task object or a registered name. Foam Stop also records the Fₓ trace.
     `cache_key` (hashable) names the program so that later calls with the same key and the same
-    argument shapes reuse its compilation (the controller must then be equivalent)."""
+    argument shapes reuse its compilation (the controller must then be equivalent).
+    `force_x`: record the end-effector Fₓ proxy trace (default: for Foam Stop only)."""
     from sim import tasks as sim_tasks
 
     task_name = task if isinstance(task, str) else registered_name(task)
     task = sim_tasks.make(task) if isinstance(task, str) else task
     n_steps = int(n_steps or task.episode_steps)
     record = tuple(record)
-    if task_name == "foam_stop" and "force_x" not in record:
-        record += ("force_x",)
+    if force_x is None:
+        force_x = task_name == "foam_stop"
+    if force_x:  # computed from the observed qpos/effort after the scan, like the demos'
+        record += tuple(k for k in ("qpos", "effort") if k not in record)
     keys = eval_keys(seed, episodes)
     bar = _Progress(n_steps, f"{task_name}: {episodes} episodes") if show_progress else None
     key = None if cache_key is None else (cache_key, task_name, task.config, n_steps, record,
@@ -282,7 +301,6 @@ def evaluate_controller(task, controller: Controller, params, *, episodes: int, 
     compiled = _PROGRAMS.get(key) if key is not None else None
     if compiled is None:
         fn = build_rollout(task, controller, n_steps, obs_keys=obs_keys, record=record,
-                           force_x_fn=force_x_fn_for(task) if "force_x" in record else None,
                            progress=_progress)
         if bar:
             bar.status(f"compiling the evaluation program ({task_name}, N={episodes}; "
@@ -303,6 +321,8 @@ def evaluate_controller(task, controller: Controller, params, *, episodes: int, 
     t2 = time.perf_counter()
     modes, success = outcomes(task, states)
     traces = {k: np.asarray(v) for k, v in traces.items()}
+    if force_x:
+        traces["force_x"] = ee_force_x(traces["qpos"], traces["effort"])
     roll = Rollouts(task_name, variant, modes, success, force_x=traces.get("force_x"),
                     train_seed=train_seed, eval_seed=seed,
                     extra={"episode_steps": n_steps, **(extra or {})})
@@ -449,8 +469,9 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
         Path(roll.extra["checkpoint"]) / "eval" / f"{roll.task}-seed{args.seed}"
     roll.save(out / f"rollouts-{roll.task}-{roll.variant}.npz")
     demo_fx = None
-    if roll.task == "foam_stop":
-        demo_fx = demo_force_x_for(roll.extra.get("config"))
+    dataset = roll.extra.get("dataset")
+    if roll.task == "foam_stop" and dataset and Path(dataset).exists():
+        demo_fx = demo_force_x(dataset)  # the checkpoint's own training demonstrations
     write_report([roll], out, demo_fx=demo_fx, print_tables=True,
                  checkpoint=roll.extra["checkpoint"], eval_seed=args.seed)
     console.print(f"{res.control_steps} control steps: compile {res.seconds_compile:.1f} s, run "
@@ -459,29 +480,20 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     return res
 
 
-def demo_force_x_for(config_name: str | None):
-    """The demonstrations' Fₓ traces per height mode, from the dataset of the checkpoint's config."""
-    if not config_name:
-        return None
-    from actjax.config import CONFIGS
-
-    cfg = CONFIGS.get(config_name)
-    if cfg is None or not cfg.data.path or not Path(cfg.data.path).exists():
-        return None
-    return demo_force_x(cfg.data.path)
-
-
 def demo_force_x(dataset_path: str | Path) -> dict[str, list[np.ndarray]]:
-    from actjax.dataset.store import EpisodeStore
-    from sim.wrench import episode_force_x
+    """The demonstrations' Fₓ traces (TCP frame) per hidden-mode name, from a recorded dataset."""
+    from actjax.dataset import EpisodeStore
     from sim import tasks as sim_tasks
 
     store = EpisodeStore.open(dataset_path)
+    if store.meta.task not in sim_tasks.TASKS:
+        raise EvalError(f"dataset {dataset_path} is of task {store.meta.task!r}, not a sim task")
+    task = sim_tasks.make(store.meta.task)
     out: dict[str, list[np.ndarray]] = {}
     for i in range(len(store)):
         ep = store[i]
-        mode = sim_tasks.mode_label("foam_stop", ep.labels)
-        out.setdefault(mode, []).append(episode_force_x(ep))
+        out.setdefault(mode_label(task, ep.labels), []).append(
+            ee_force_x(ep.follower_qpos, ep.follower_effort))
     return out
 
 

@@ -30,17 +30,8 @@ def abstract_model(config: ModelConfig) -> tuple[nnx.GraphDef, nnx.State]:
 
 
 def init_state(config: ModelConfig, seed: int = 0) -> tuple[nnx.GraphDef, nnx.State]:
-    """(graphdef, freshly initialised state), built in one compiled program.
-
-    Much faster than eager construction, which dispatches every initialiser separately.
-    """
-    graphdef, _ = abstract_model(config)
-
-    @jax.jit
-    def init(key):
-        return nnx.state(ACT(config, rngs=nnx.Rngs(params=key)))
-
-    return graphdef, init(jax.random.key(seed))
+    """(graphdef, freshly initialised state). Eager: the initialisers draw on the host (fast)."""
+    return nnx.split(ACT(config, rngs=nnx.Rngs(params=seed)))
 
 
 def init_model(config: ModelConfig, seed: int = 0) -> ACT:

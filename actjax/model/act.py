@@ -18,6 +18,7 @@ import numpy as np
 from flax import nnx
 
 from actjax.config import ModelConfig
+from actjax.model import init
 from actjax.model.posemb import sine_table_1d, sine_table_2d
 from actjax.model.resnet import ResNet18
 from actjax.model.transformer import Decoder, Encoder, Keys, linear
@@ -25,7 +26,7 @@ from actjax.model.transformer import Decoder, Encoder, Keys, linear
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
-_EMBED_INIT = nnx.initializers.normal(1.0)  # torch nn.Embedding default N(0, 1)
+_EMBED_INIT = init.standard_normal()  # torch nn.Embedding default N(0, 1)
 
 
 class ACT(nnx.Module):

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from actjax.model import init
+
 BN_EPS = 1e-5  # torchvision FrozenBatchNorm2d
 
 
@@ -47,7 +49,7 @@ def _conv(cin, cout, k, stride, pad, dtype, rngs):
     return nnx.Conv(
         cin, cout, kernel_size=(k, k), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
         use_bias=False, dtype=dtype, param_dtype=jnp.float32,
-        kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
+        kernel_init=init.kaiming_normal_fan_out(),
         rngs=rngs,
     )
 

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-# Transformer matrices: xavier_uniform, as DETR / LeRobot reset them; attention biases zero.
-XAVIER = nnx.initializers.xavier_uniform()
+from actjax.model import init
+
 
 
 class Keys:
@@ -37,20 +37,14 @@ def dropout(x, rate: float, keys: Keys | None):
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
 
 
-def torch_bias_init(fan_in: int):
-    """torch.nn.Linear's default bias init, U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    bound = 1.0 / math.sqrt(fan_in)
-
-    def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-    return init
-
-
 def linear(din: int, dout: int, dtype, rngs: nnx.Rngs, *, xavier: bool = False, zero_bias: bool = False):
-    """nnx.Linear with torch's default init (or xavier), float32 params, `dtype` compute."""
-    kernel_init = XAVIER if xavier else nnx.initializers.variance_scaling(1 / 3, "fan_in", "uniform")
-    bias_init = nnx.initializers.zeros_init() if zero_bias else torch_bias_init(din)
+    """nnx.Linear with torch's default init, float32 params, `dtype` compute.
+
+    xavier: xavier_uniform kernel, as DETR / LeRobot reset the transformer matrices;
+    zero_bias: torch MultiheadAttention's zero projection biases.
+    """
+    kernel_init = init.xavier_uniform() if xavier else init.torch_linear_kernel()
+    bias_init = init.zeros if zero_bias else init.torch_bias(din)
     return nnx.Linear(
         din, dout, dtype=dtype, param_dtype=jnp.float32, kernel_init=kernel_init,
         bias_init=bias_init, rngs=rngs,

@@ -43,14 +43,17 @@ class FirstOrderJoints:
         target = np.asarray(target, dtype=np.float64)
         torque = np.asarray(torque, dtype=bool)
         cap = np.asarray(current_cap, dtype=np.float64)
+        # exact first-order step, velocity-limited: stable for any dt, so a long idle gap is
+        # crossed in at most 50 substeps instead of thousands
+        sub = max(SUBSTEP_S, (t - self.t) / 50.0)
         while self.t < t:
-            dt = min(SUBSTEP_S, t - self.t)
+            dt = min(sub, t - self.t)
             self.t += dt
             err = target - self.q
-            v = np.clip(err / TAU_S, -self.vmax, self.vmax)
-            v = np.where(torque, v, 0.0)
-            self.q = self.q + v * dt
-            self.qd = v
+            dq = np.clip(err * -math.expm1(-dt / TAU_S), -self.vmax * dt, self.vmax * dt)
+            dq = np.where(torque, dq, 0.0)
+            self.q = self.q + dq
+            self.qd = dq / dt
             self.current = np.where(torque, np.clip(KP_A_PER_RAD * err + self.load, -cap, cap), 0.0)
             if not torque.all():
                 self._free_motion(self.t, ~torque)

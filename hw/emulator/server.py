@@ -77,7 +77,12 @@ class EmulatorServer:
     def serve(self) -> None:
         fds = list(self.fds)
         while not self.stopping.is_set():
-            ready, _, _ = select.select(fds, [], [], 0.05)
+            ready, _, _ = select.select(fds, [], [], 0.02)
+            if not ready:  # idle: keep physics and the Bus Watchdog current
+                with self.lock:
+                    now = time.perf_counter()
+                    for bus in self.buses.values():
+                        bus.update(now)
             for fd in ready:
                 try:
                     data = os.read(fd, 4096)

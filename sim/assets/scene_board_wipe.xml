@@ -1,7 +1,8 @@
 <!-- board_wipe scene: the follower holds an eraser (tool_eraser.xml) over a whiteboard.
      The board face rides on a stiff vertical spring, so the normal force is k * deflection, read
-     from the state (sim/tasks/board_wipe.py). Its base is a mocap body: the planar pose and the
-     hidden height offset are set per episode in mjx.Data, one compiled model for all of them.
+     from the state (sim/tasks/board_wipe.py). The planar pose and the hidden height offset are set
+     per episode through the model's body_pos/quat of board_base (ContactTask.place_bodies: MJX
+     does not move jointed children of mocap bodies), one compiled model for all of them.
      Only the eraser (contype 8) collides with the board face (conaffinity 8): one box-box pair. -->
 <mujoco model="board_wipe">
   <include file="vx300s.xml"/>
@@ -11,8 +12,8 @@
     <geom name="table" type="plane" size="1 1 0.05" rgba="0.55 0.45 0.35 1" contype="1" conaffinity="0"/>
     <camera name="front" pos="1.0 0 0.6" xyaxes="0 1 0 -0.5 0 0.85"/>
     <camera name="top" pos="0.35 0 1.0" xyaxes="0 -1 0 1 0 0"/>
-    <!-- mocap z = the undeformed height of the board face -->
-    <body name="board_base" mocap="true" pos="0.36 0 0.02">
+    <!-- board_base z = the undeformed height of the board face -->
+    <body name="board_base" pos="0.36 0 0.02">
       <geom name="board_frame" type="box" pos="0 0 -0.014" size="0.16 0.12 0.006" rgba="0.3 0.3 0.32 1"
             contype="0" conaffinity="0"/>
       <body name="board" gravcomp="1">

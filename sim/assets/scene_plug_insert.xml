@@ -1,5 +1,6 @@
-<!-- plug_insert scene: a plug stands tilted in a power-strip socket. The socket is a mocap body
-     (planar pose set per episode in mjx.Data). The plug hangs on two joints under it:
+<!-- plug_insert scene: a plug stands tilted in a power-strip socket. The socket's planar pose is set per
+     episode through the model's body_pos/quat (ContactTask.place_bodies: MJX does not move jointed
+     children of mocap bodies). The plug hangs on two joints under it:
        plug_z     vertical slide, the insertion depth (0 = resting on the strip, -0.014 = seated)
        plug_tilt  hinge about the socket's y axis at the strip face: the lean a push must correct
      Joint friction holds a pushed tilt; the insertion detent (a force bump that jams when the plug
@@ -14,8 +15,8 @@
     <geom name="table" type="plane" size="1 1 0.05" rgba="0.55 0.45 0.35 1" contype="1" conaffinity="0"/>
     <camera name="front" pos="1.0 0 0.6" xyaxes="0 1 0 -0.5 0 0.85"/>
     <camera name="top" pos="0.35 0 1.0" xyaxes="0 -1 0 1 0 0"/>
-    <!-- mocap z = the strip face the plug rests on -->
-    <body name="socket" mocap="true" pos="0.36 0 0.04">
+    <!-- socket z = the strip face the plug rests on -->
+    <body name="socket" pos="0.36 0 0.04">
       <geom name="power_strip" type="box" pos="0 0 -0.02" size="0.03 0.09 0.02" rgba="0.92 0.92 0.9 1"
             contype="0" conaffinity="0"/>
       <geom name="socket_face" type="box" pos="0 0 0.0005" size="0.016 0.022 0.0005" rgba="0.6 0.6 0.6 1"
@@ -23,7 +24,7 @@
       <body name="plug" gravcomp="1">
         <joint name="plug_z" type="slide" axis="0 0 1" range="-0.014 0" armature="0.5" damping="20"
                frictionloss="3"/>
-        <joint name="plug_tilt" type="hinge" axis="0 1 0" range="-0.6 0.6" frictionloss="0.03" damping="0.01"/>
+        <joint name="plug_tilt" type="hinge" axis="0 1 0" range="-0.6 0.6" frictionloss="0.3" damping="0.01"/>
         <inertial pos="0 0 0.02" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
         <geom name="plug_body" type="box" pos="0 0 0.02" size="0.012 0.018 0.02" rgba="0.15 0.15 0.15 1"
               contype="4" conaffinity="0" condim="3" friction="0.8 0.005 0.0001"/>

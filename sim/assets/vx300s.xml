@@ -37,7 +37,7 @@
               rgba="0.8 0.8 0.8 1"/>
       </default>
       <default class="finger">
-        <joint type="slide" range="0 0.041" damping="40" armature="0.243"/>
+        <joint type="slide" range="0 0.041" damping="1"/>
       </default>
     </default>
   </default>
@@ -75,7 +75,9 @@
                   <site name="tcp" pos="0.135 0 0" size="0.005" rgba="1 0 0 1"/>
                   <body name="gripper_motor" pos="0.02 0 0">
                     <inertial pos="0 0 0" mass="0.01" diaginertia="1e-6 1e-6 1e-6"/>
-                    <joint name="gripper" axis="1 0 0" range="0 1.6" armature="1.6e-4" damping="0.003"/>
+                    <!-- the sysID finger armature 0.243 kg and damping 40 N*s/m of both fingers,
+                         reflected through the 0.025625 m/rad coupling onto the motor hinge -->
+                    <joint name="gripper" axis="1 0 0" range="0 1.6" armature="3.2e-4" damping="0.0525"/>
                   </body>
                   <body name="finger_left" pos="0.07 0 0">
                     <inertial pos="0.03 0 0" mass="0.086" diaginertia="6e-05 4.5e-05 1.8e-05"/>

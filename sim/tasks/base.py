@@ -171,7 +171,7 @@ class ContactTask:
         # the compiled reset; the first mjx.step recomputes every derived quantity anyway)
         gravity = jnp.asarray(self._start_gravity)
         q_follow = goal - gravity / jnp.asarray(self.config.servo.kp)
-        data = mjx.kinematics(m, data.replace(qpos=rb.full_qpos(self.mj_model.qpos0, q_follow)))
+        data = mjx.kinematics(m, data.replace(qpos=rb.full_qpos(data.qpos, q_follow)))
         servo = servo_lib.init_state(goal).replace(torque=gravity)
         info = {**info, "rng": r_next, "step": jnp.int32(0), "servo": servo,
                 "start_cmd": goal, "prev_tcp": self.tcp_pos(data)}

@@ -76,7 +76,6 @@ class BoardWipe(base.ContactTask):
         m = super().build_model()
         self._board_q = base.joint_qpos_adr(m, "board_z")
         self._board_dof = base.joint_dof_adr(m, "board_z")
-        self._mocap = base.mocap_index(m, "board_base")
         self._face_site = int(m.site(ERASER_SITE).id)
         m.jnt_stiffness[m.joint("board_z").id] = self.config.stiffness
         m.dof_damping[self._board_dof] = self.config.damping
@@ -94,10 +93,9 @@ class BoardWipe(base.ContactTask):
         offset = jnp.asarray(cfg.height_offsets, jnp.float32)[mode] + jax.random.uniform(
             r_jit, (), minval=-cfg.height_jitter, maxval=cfg.height_jitter)
         top = jnp.float32(cfg.board_height) + offset
-        data = data.replace(
-            mocap_pos=data.mocap_pos.at[self._mocap].set(jnp.concatenate([xy, top[None]])),
-            mocap_quat=data.mocap_quat.at[self._mocap].set(base.yaw_quat(yaw)))
-        info = {self.mode_key: mode.astype(jnp.int32), "board_top": top,
+        fields = self.place_bodies({"board_base": (jnp.concatenate([xy, top[None]]),
+                                                   base.yaw_quat(yaw))})
+        info = {"model_fields": fields, self.mode_key: mode.astype(jnp.int32), "board_top": top,
                 "pose": jnp.append(xy, yaw).astype(jnp.float32),
                 "wiped": jnp.zeros((cfg.n_cells,), jnp.bool_),
                 "force": jnp.float32(0.0), "max_force": jnp.float32(0.0)}

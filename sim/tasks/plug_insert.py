@@ -2,7 +2,7 @@
 
 The paper's task: a plug rests tilted on a power strip; the gripper lightly pushes it until it
 stands vertical, then presses down with enough force to overcome the socket's friction and seat it.
-Here the plug hangs under the socket (a mocap body) on a vertical slide (insertion depth) and a
+Here the plug hangs under the socket on a vertical slide (insertion depth) and a
 hinge (lean about the socket's y axis). The closed finger pads are the only geoms that touch it:
 they push its side to right it and press its top to insert it (real contacts, box-box).
 
@@ -79,7 +79,6 @@ class PlugInsert(base.ContactTask):
         self._z_dof = base.joint_dof_adr(m, "plug_z")
         self._t_q = base.joint_qpos_adr(m, "plug_tilt")
         self._t_dof = base.joint_dof_adr(m, "plug_tilt")
-        self._mocap = base.mocap_index(m, "socket")
         self._nv = int(m.nv)
         return m
 
@@ -94,11 +93,9 @@ class PlugInsert(base.ContactTask):
         mag = jax.random.uniform(r_tilt, (), minval=cfg.tilt_range[0], maxval=cfg.tilt_range[1])
         tilt = jnp.where(side == 1, mag, -mag)
         face = jnp.float32(self.mj_model.body("socket").pos[2])
-        data = data.replace(
-            mocap_pos=data.mocap_pos.at[self._mocap].set(jnp.concatenate([xy, face[None]])),
-            mocap_quat=data.mocap_quat.at[self._mocap].set(base.yaw_quat(yaw)),
-            qpos=data.qpos.at[self._t_q].set(tilt))
-        info = {self.mode_key: side.astype(jnp.int32), "pose": jnp.append(xy, yaw).astype(jnp.float32),
+        fields = self.place_bodies({"socket": (jnp.concatenate([xy, face[None]]), base.yaw_quat(yaw))})
+        data = data.replace(qpos=data.qpos.at[self._t_q].set(tilt))
+        info = {"model_fields": fields, self.mode_key: side.astype(jnp.int32), "pose": jnp.append(xy, yaw).astype(jnp.float32),
                 "face_z": face, "tilt0": tilt, "pressing": jnp.bool_(False),
                 "attempts": jnp.int32(0), "inserted_attempt": jnp.int32(0),
                 "max_depth": jnp.float32(0.0)}
@@ -174,9 +171,10 @@ TO_SIDE, SIDE_DOWN, PUSH, LIFT, OVER, DESCEND, PRESS, RETREAT, RETRY = range(9)
 
 @dataclasses.dataclass(frozen=True)
 class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
-    push_speed: tuple[float, float] = (0.015, 0.025)  # m/s, slowing down as the plug nears upright
+    push_speed: tuple[float, float] = (0.025, 0.04)  # m/s, slowing down as the plug nears upright
+    approach_clearance: float = 0.015  # m above the plug's top before coming down on it
     push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
-    side_clearance: float = 0.008  # m between the pads and the leaning plug before the push
+    side_clearance: float = 0.005  # m between the pads and the leaning plug before the push
     # The operator judges "upright" by eye: usually within ~1 deg, but with probability `p_misjudge`
     # stops at a visible 5-8 deg lean, presses, feels it jam, lifts and corrects (a second attempt).
     p_misjudge: float = 0.2
@@ -186,6 +184,8 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     press_patience_s: float = 0.6  # pressing this long at full depth without insertion = jammed
     seated_drop: float = 0.007  # the fingertips seen this far below the contact = plug went in [m]
     retreat: float = 0.05  # m
+    steer_gain: float = 0.15  # per tick, leader correction toward putting the follower on target
+    settle_tol: float = 0.003  # m, the follower is "there" within this
 
 
 @teleop_lib.register("plug_insert")
@@ -209,8 +209,15 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                 "press_depth": teleop_lib.draw(jax.random.fold_in(r[5], 1), c.press_depth),
                 "attempt": jnp.int32(0)}
 
+    def steer(self, ts, f, target, speed, mask=(1.0, 1.0, 1.0)):
+        """Leader TCP moved so that the *follower* approaches `target` (the operator corrects by
+        eye for the follower's sag and lag), at most `speed` [m/s], on the axes in `mask`."""
+        m = jnp.asarray(mask, jnp.float32)
+        goal = ts.tcp + m * self.config.steer_gain * (target - f)
+        return teleop_lib.move_toward(ts.tcp, goal, speed * self.dt)
+
     def plan(self, obs, ts):
-        c, tc, p = self.config, self.task.config, ts.params
+        c, p = self.config, ts.params
         dt = self.dt
         x, y, yaw, tilt = (obs["env_state"][i] for i in range(4))
         center = jnp.stack([x, y])
@@ -223,46 +230,46 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         f_lateral = jnp.linalg.norm(f[:2] - center - u * f_local)
         ph, age = ts.phase, ts.tick - ts.phase_tick
         residual = jnp.where(p["attempt"] == 0, p["residual_first"], p["residual_retry"])
+        there = lambda target: jnp.linalg.norm(f - target) < c.settle_tol  # noqa: E731
 
         # TO_SIDE / SIDE_DOWN: beside the leaning top, then down to the pushing height
         lean_x = PLUG_HEIGHT * jnp.sin(jnp.abs(tilt)) + PLUG_HALF[0] * jnp.cos(tilt)
         side_xy = center + u * sgn * (lean_x + PAD_HALF + c.side_clearance)
         goal_side = jnp.concatenate([side_xy, above[None]])
-        tcp_side = teleop_lib.move_toward(ts.tcp, goal_side, p["move_speed"] * dt)
-        goal_down = ts.tcp.at[2].set(face + c.push_height)
-        tcp_down = teleop_lib.move_toward(ts.tcp, goal_down, p["move_speed"] * dt)
-        # PUSH: toward upright, slowing down as the lean shrinks; never past the upright contact
-        cur = jnp.dot(ts.tcp[:2] - center, u)
-        upright = sgn * (PLUG_HALF[0] + PAD_HALF - 0.0005)
-        speed = p["push_speed"] * jnp.clip(jnp.abs(tilt) / 0.15, 0.25, 1.0)
-        nxt = jnp.where(sgn > 0, jnp.maximum(cur - speed * dt, upright),
-                        jnp.minimum(cur + speed * dt, upright))
-        looks_upright = (sgn * tilt <= residual) | (jnp.abs(nxt - upright) < 1e-4)
-        holding = ts.notice_tick >= 0  # the operator has decided it is upright and is reacting
-        nxt = jnp.where(holding, cur, nxt)
-        tcp_push = jnp.concatenate([center + u * nxt, ts.tcp[2:]])
+        tcp_side = self.steer(ts, f, goal_side, p["move_speed"])
+        goal_down = jnp.concatenate([side_xy, (face + c.push_height)[None]])
+        tcp_down = self.steer(ts, f, goal_down, p["move_speed"])
+        # PUSH: toward upright, slowing down as the lean shrinks, until it looks upright or the
+        # follower's pads are where an upright plug's side is
+        upright = PLUG_HALF[0] + PAD_HALF - 0.0005
+        speed = p["push_speed"] * jnp.clip(jnp.abs(tilt) / 0.15, 0.3, 1.0)
+        looks_upright = (sgn * tilt <= residual) | (sgn * f_local <= upright)
+        holding = ts.notice_tick >= 0  # decided; the reaction time runs while the hand stops
+        step_xy = jnp.where(holding, 0.0, -sgn * speed * dt) * u
+        tcp_push = ts.tcp.at[:2].add(step_xy)
         # LIFT / OVER: up, then above the plug's top
-        tcp_lift = teleop_lib.move_toward(ts.tcp, ts.tcp.at[2].set(above), p["move_speed"] * dt)
+        tcp_lift = self.steer(ts, f, f.at[2].set(above), p["move_speed"], (0.0, 0.0, 1.0))
         goal_over = jnp.concatenate([center, above[None]])
-        tcp_over = teleop_lib.move_toward(ts.tcp, goal_over, p["move_speed"] * dt)
-        # DESCEND: onto the top until the fingertips are seen to stop
-        tcp_desc = ts.tcp.at[2].add(-p["descend_speed"] * dt)
+        tcp_over = self.steer(ts, f, goal_over, p["move_speed"])
+        # DESCEND: onto the top, still centring by eye, until the fingertips are seen to stop
+        tcp_desc = self.steer(ts, f, goal_over, p["move_speed"], (1.0, 1.0, 0.0))
+        tcp_desc = tcp_desc.at[2].add(-p["descend_speed"] * dt)
         ts_w, react = self.watch_descent(ts, p["descend_speed"])
         # PRESS: keep pushing the leader below the top
         press_z = ts.anchor[2] - p["press_depth"]
         tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - p["descend_speed"] * dt))
         went_in = (f[2] < ts.anchor[2] - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
             jnp.abs(f_local) < PLUG_HALF[0])
-        # RETREAT / RETRY: straight up
-        tcp_up = teleop_lib.move_toward(ts.tcp, ts.tcp.at[2].set(above + c.retreat),
-                                        p["move_speed"] * dt)
+        # RETREAT: straight up and stay
+        tcp_up = self.steer(ts, f, f.at[2].set(above + c.retreat), p["move_speed"], (0.0, 0.0, 1.0))
 
         tcp = jnp.select(
             [ph == TO_SIDE, ph == SIDE_DOWN, ph == PUSH, ph == LIFT, ph == OVER, ph == DESCEND,
              ph == PRESS, ph == RETRY],
             [tcp_side, tcp_down, tcp_push, tcp_lift, tcp_over, tcp_desc, tcp_press, tcp_lift],
             tcp_up)
-        # the push's "looks upright" decision and the descent's stall share the reaction timer
+        # the push's "looks upright", the descent's stall and the press's "went in" each start the
+        # operator's reaction timer
         notice_push = jnp.where((ph == PUSH) & (ts.notice_tick < 0) & looks_upright, ts.tick,
                                 ts.notice_tick)
         notice_press = jnp.where((ph == PRESS) & (ts.notice_tick < 0) & went_in, ts.tick,
@@ -274,23 +281,21 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         ts = ts.replace(tcp=tcp, armed=armed, notice_tick=notice,
                         anchor=jnp.where((ph == DESCEND) & react, f, ts.anchor))
         full_depth = age * dt > p["press_depth"] / p["descend_speed"] + c.press_patience_s
+        high = f[2] >= above - c.settle_tol
         transitions = [
-            ((ph == TO_SIDE) & (jnp.linalg.norm(goal_side - tcp) < 1e-3), SIDE_DOWN),
-            ((ph == SIDE_DOWN) & (jnp.abs(tcp[2] - goal_down[2]) < 1e-3), PUSH),
+            ((ph == TO_SIDE) & there(goal_side), SIDE_DOWN),
+            ((ph == SIDE_DOWN) & there(goal_down), PUSH),
             ((ph == PUSH) & reacted, LIFT),
-            ((ph == LIFT) & (tcp[2] >= above - 1e-3), OVER),
-            ((ph == OVER) & (jnp.linalg.norm(goal_over - tcp) < 1e-3), DESCEND),
+            ((ph == LIFT) & high, OVER),
+            ((ph == OVER) & there(goal_over), DESCEND),
             ((ph == DESCEND) & react, PRESS),
             ((ph == PRESS) & reacted, RETREAT),
-            ((ph == PRESS) & ~(notice >= 0) & full_depth, RETRY),
-            ((ph == RETRY) & (tcp[2] >= above - 1e-3), TO_SIDE),
+            ((ph == PRESS) & (notice < 0) & full_depth, RETRY),
+            ((ph == RETRY) & high, TO_SIDE),
         ]
-        new_phase = ts.phase
         for cond, target in transitions:
             ts = self.enter(ts, cond, target)
         changed = ts.phase != ph
         ts = self.reset_watch(ts, changed)
         retry = changed & (ph == RETRY)
-        ts = ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32)})
-        del new_phase
-        return ts
+        return ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32)})

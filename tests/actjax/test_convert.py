@@ -64,11 +64,14 @@ def _imagenet(img: np.ndarray) -> jnp.ndarray:
     return jnp.asarray((x - convert.IMAGENET_MEAN) / convert.IMAGENET_STD)
 
 
+@pytest.mark.slow
 def test_torchvision_resnet18_trunk_parity(trunk_fixture, trunk_weights_file):
     from actjax.model.resnet import ResNet18
 
     graphdef, state = nnx.split(ResNet18(rngs=nnx.Rngs(0)))
-    params = convert.load_backbone_weights({"backbone": nnx.to_pure_dict(state)}, trunk_weights_file)
+    params = convert.load_backbone_weights(
+        {"backbone": nnx.to_pure_dict(state)}, trunk_weights_file
+    )
     nnx.replace_by_pure_dict(state, params["backbone"])
 
     @jax.jit
@@ -167,7 +170,9 @@ def test_lerobot_config_is_inferred(lerobot_case):
     else:
         assert m.camera_names == () and m.env_state_dim == 5
     assert conv.config.variant.value == "act"
-    assert conv.config.runtime.temporal_ensemble is False and conv.config.runtime.n_action_steps == 8
+    assert (
+        conv.config.runtime.temporal_ensemble is False and conv.config.runtime.n_action_steps == 8
+    )
 
 
 def test_lerobot_chunk_and_posterior_parity(lerobot_case):
@@ -219,14 +224,16 @@ def original_state_dict(lerobot_sd: dict, n_decoder_layers: int, seed: int = 7) 
     for name, v in lerobot_sd.items():
         for new, old in _TO_ORIGINAL:
             if name.startswith(new):
-                out[old + name[len(new):]] = v
+                out[old + name[len(new) :]] = v
                 break
         else:
             raise AssertionError(f"unmapped fixture tensor {name}")
     first = {k: v for k, v in out.items() if k.startswith("model.transformer.decoder.layers.0.")}
     for i in range(1, n_decoder_layers):
         for k, v in first.items():
-            out[k.replace(".layers.0.", f".layers.{i}.")] = rng.normal(size=v.shape).astype(np.float32)
+            out[k.replace(".layers.0.", f".layers.{i}.")] = rng.normal(size=v.shape).astype(
+                np.float32
+            )
     d = out["model.query_embed.weight"].shape[1]
     out["model.is_pad_head.weight"] = rng.normal(size=(1, d)).astype(np.float32)
     out["model.is_pad_head.bias"] = np.zeros(1, np.float32)
@@ -242,10 +249,18 @@ def original_files(tmp_path_factory):
     # dataset_stats as the one-line conversion of the original's pickle writes it.
     from safetensors.numpy import load_file
 
-    st = load_file(str(FIXTURES / "lerobot_cam" / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
-    stats = {"qpos_mean": st["observation.state.mean"], "qpos_std": st["observation.state.std"],
-             "action_mean": st["action.mean"], "action_std": st["action.std"],
-             "example_qpos": np.zeros((3, 7), np.float32)}
+    st = load_file(
+        str(
+            FIXTURES / "lerobot_cam" / "policy_preprocessor_step_3_normalizer_processor.safetensors"
+        )
+    )
+    stats = {
+        "qpos_mean": st["observation.state.mean"],
+        "qpos_std": st["observation.state.std"],
+        "action_mean": st["action.mean"],
+        "action_std": st["action.std"],
+        "example_qpos": np.zeros((3, 7), np.float32),
+    }
     (tmp / "dataset_stats.json").write_text(json.dumps({k: v.tolist() for k, v in stats.items()}))
     return fixture, ckpt, tmp / "dataset_stats.json"
 
@@ -259,7 +274,9 @@ def test_original_act_parity_first_decoder_layer(original_files):
     obs = conv.norm_stats.normalize_obs(fixture_obs(fixture, conv.config))
     chunk = conv.norm_stats.unnormalize_action(np.asarray(model(obs)[0]))
     err = np.abs(chunk - fixture["chunk"]).max()
-    assert err <= TOL, f"original ACT layout: max abs error {err:.2e} vs the same weights in LeRobot"
+    assert err <= TOL, (
+        f"original ACT layout: max abs error {err:.2e} vs the same weights in LeRobot"
+    )
 
 
 def test_original_act_needs_cameras_and_json_stats(original_files, tmp_path):
@@ -276,6 +293,7 @@ def test_original_act_needs_cameras_and_json_stats(original_files, tmp_path):
 # CLI -> run folder -> Policy.load, and layouts that must be refused
 
 
+@pytest.mark.slow
 def test_cli_writes_a_checkpoint_policy_load_runs(tmp_path, capsys):
     from actjax.policy import Policy
 
@@ -315,7 +333,9 @@ def test_unsupported_layouts_get_clear_errors(tmp_path):
     # An ACT whose feed-forward width differs between layers: no actjax layout fits.
     bad = dict(sd)
     bad["model.encoder.layers.1.linear1.weight"] = np.zeros((48, 32), np.float32)
-    with pytest.raises(convert.ConversionError, match=r"encoder\.layers\.1\.linear1\.kernel: shape"):
+    with pytest.raises(
+        convert.ConversionError, match=r"encoder\.layers\.1\.linear1\.kernel: shape"
+    ):
         convert.from_lerobot(rewrite("ragged", bad))
     # config.json and weights disagree.
     with pytest.raises(convert.ConversionError, match="dim_model=64"):
@@ -369,3 +389,69 @@ def test_torch_pickles_load_weights_only(trunk_fixture, tmp_path):
     torch.save({"x": Payload()}, tmp_path / "evil.pth")
     with pytest.raises(convert.ConversionError, match="weights_only=True"):
         convert.read_tensors(tmp_path / "evil.pth")
+
+
+def test_backbone_weights_from_npz_match_safetensors(trunk_fixture, trunk_weights_file, tmp_path):
+    from actjax.model.resnet import ResNet18
+
+    np.savez(tmp_path / "resnet18.npz", **regenerate_state_dict(trunk_fixture))
+    _, state = nnx.split(ResNet18(rngs=nnx.Rngs(0)))
+    params = {"backbone": nnx.to_pure_dict(state)}
+    a = convert.load_backbone_weights(params, trunk_weights_file)
+    b = convert.load_backbone_weights(params, tmp_path / "resnet18.npz")
+    assert jax.tree.all(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), a, b))
+
+
+def test_min_max_and_quantile_modes_become_exact_mean_std():
+    rng = np.random.default_rng(0)
+    lo, hi = rng.normal(size=5).astype(np.float32), None
+    hi = lo + rng.uniform(0.5, 2, 5).astype(np.float32)
+    x = rng.normal(size=(10, 5)).astype(np.float32)
+    for mode, keys in (("MIN_MAX", ("min", "max")), ("QUANTILES", ("q01", "q99"))):
+        mean, std = convert._affine_stats("k", mode, dict(zip(keys, (lo, hi), strict=True)), 5, [])
+        lerobot = 2 * (x - lo) / (hi - lo) - 1
+        np.testing.assert_allclose((x - mean) / std, lerobot, rtol=1e-5, atol=1e-5)
+
+
+def test_camera_stats_other_than_imagenet_are_refused(tmp_path):
+    # Only the saved processor says so (LeRobot runs the processor, not config.json's mapping).
+    folder = write_lerobot_folder("cam", tmp_path / "cam")
+    spec = json.loads((folder / "policy_preprocessor.json").read_text())
+    for step in spec["steps"]:
+        if step["registry_name"] == "normalizer_processor":
+            step["config"]["norm_map"]["VISUAL"] = "IDENTITY"
+    (folder / "policy_preprocessor.json").write_text(json.dumps(spec))
+    with pytest.raises(convert.ConversionError, match="ImageNet"):
+        convert.from_lerobot(folder)
+    for f in folder.glob("policy_*"):  # no stats at all: refuse rather than run unnormalised
+        f.unlink()
+    with pytest.raises(convert.ConversionError, match="no normalisation stats"):
+        convert.from_lerobot(folder)
+
+
+def test_cli_original_run_folder_round_trips(original_files, tmp_path):
+    from actjax.checkpoint import load_for_inference
+
+    _, ckpt, stats = original_files
+    out = tmp_path / "run"
+    convert.main(
+        [
+            "original",
+            str(ckpt),
+            str(out),
+            "--stats",
+            str(stats),
+            "--camera-names",
+            "top",
+            "--image-size",
+            "64",
+            "96",
+            "--n-heads",
+            "4",
+        ]
+    )
+    config, params, norm = load_for_inference(out)
+    conv = convert.from_original(ckpt, stats, camera_names=("top",), image_size=(64, 96), n_heads=4)
+    assert config == conv.config and norm == conv.norm_stats
+    assert jax.tree.all(jax.tree.map(np.array_equal, params, conv.params))
+    assert "first" in (out / convert.SOURCE_FILE).read_text()  # the note on decoder layers 2..7

@@ -184,10 +184,11 @@ def test_decoder_output_first_ignores_later_layers(build, tiny):
     obs = tiny().model.fake_obs(2)
     for mode, affected in (("first", False), ("last", True)):
         built = build(tiny(decoder_output=mode).model)
+        a, _ = built.forward(built.state, obs)
+        pure = nnx.to_pure_dict(built.state)
+        pure["decoder"]["layers"][1]["linear2"]["bias"] = pure["decoder"]["layers"][1]["linear2"]["bias"] + 1.0
         state = jax.tree.map(lambda x: x, built.state)
-        a, _ = built.forward(state, obs)
-        layer2 = state["decoder"]["layers"][1]["linear2"]["bias"]
-        layer2.value = layer2.value + 1.0
+        nnx.replace_by_pure_dict(state, pure)
         b, _ = built.forward(state, obs)
         assert (not np.allclose(a, b, atol=1e-6)) == affected, mode
 

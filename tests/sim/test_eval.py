@@ -109,14 +109,20 @@ def test_teleop_replay_scores_like_teleop(task_runs, name):
 
 
 def test_eval_seeds_are_disjoint_from_recording():
+    from sim.record import episode_keys
+
     assert sim_eval.EVAL_SEED_OFFSET >= sim_eval.RECORD_SEED_LIMIT
-    a = np.asarray(jax.random.key_data(sim_eval.eval_keys(0, 4))) if hasattr(jax.random, "key_data") \
-        else np.asarray(sim_eval.eval_keys(0, 4))
-    b = np.asarray(sim_eval.eval_keys(1, 4))
-    assert not np.array_equal(a, b)
-    np.testing.assert_array_equal(np.asarray(sim_eval.eval_keys(0, 4)), a)  # reproducible
+    ev = np.asarray(sim_eval.eval_keys(0, 64))
+    np.testing.assert_array_equal(np.asarray(sim_eval.eval_keys(0, 64)), ev)  # reproducible
+    assert not np.array_equal(np.asarray(sim_eval.eval_keys(1, 64)), ev)
+    rec = np.concatenate([np.asarray(jax.random.key_data(episode_keys(s, 64))) for s in (0, 1, 2)])
+    assert not {tuple(k) for k in rec} & {tuple(k) for k in ev}
     with pytest.raises(ValueError, match="seed"):
         sim_eval.eval_keys(-1, 4)
+    with pytest.raises(SystemExit):  # sim.record refuses root seeds that evaluation uses
+        from sim.record import main as record_main
+
+        record_main(["--task", "foam_stop", "--seed", str(2**20), "--out", "/nonexistent"])
 
 
 # ------------------------------------------------------------------------ policy in the loop

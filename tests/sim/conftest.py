@@ -1,0 +1,45 @@
+"""Shared, session-scoped compiled sim programs: one scripted-demo rollout per task per session.
+
+An MJX compile costs 15-40 s on the 2-core CI machine (minutes when it is loaded), so every test
+that needs episodes of a task takes them from `demos(name)`; replays reuse the same compiled
+program (`Rollout.run(keys, leader=...)`)."""
+
+import sim  # noqa: F401  (XLA_FLAGS before jax initialises)
+import jax
+import pytest
+
+from sim.record import episode_keys, get_rollout
+
+BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)
+SEED = 2024
+
+
+@pytest.fixture(scope="session")
+def demos():
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            ro = get_rollout(name, BATCH)
+            keys = episode_keys(SEED, BATCH)
+            traj, metrics, modes = ro.run(keys)
+            cache[name] = dict(rollout=ro, task=ro.task, keys=keys, traj=traj, metrics=metrics,
+                               modes=modes)
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def resets():
+    """Per task: jitted vmapped reset over many keys (cheap: no physics step inside)."""
+    cache = {}
+
+    def get(name, n=300):
+        if (name, n) not in cache:
+            task = get_rollout(name, BATCH).task
+            states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(7), n))
+            cache[(name, n)] = (task, states)
+        return cache[(name, n)]
+
+    return get
