@@ -19,6 +19,7 @@ in the environment that wrote it (see `ORIGINAL_STATS_HINT`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 from collections.abc import Mapping
@@ -82,10 +83,15 @@ def _read_torch_pickle(path: Path) -> dict[str, np.ndarray]:
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as e:  # weights_only refuses pickles that carry code
+        # torch's own message suggests weights_only=False; show only the reason it refused.
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        reason = next(
+            (ln for ln in lines if "GLOBAL" in ln), lines[0] if lines else type(e).__name__
+        )
         raise ConversionError(
-            f"{path}: torch.load(weights_only=True) refused it ({e}); only plain state_dicts of "
-            "tensors are accepted"
-        ) from e
+            f"{path}: torch.load(weights_only=True) refused it ({reason}); only plain "
+            "state_dicts of tensors are accepted, since other pickles can run code when loaded"
+        ) from None
     # Lightning/trainer wrappers keep the weights one level down.
     for key in ("state_dict", "model_state_dict", "model"):
         if isinstance(obj, Mapping) and isinstance(obj.get(key), Mapping):
@@ -558,18 +564,15 @@ def _locate_lerobot(path: Path) -> tuple[Path, Path]:
 # Building the actjax (Config, params, NormStats)
 
 
+@dataclasses.dataclass
 class Converted:
     """A converted policy: what a run folder holds (config, params pure dict, NormStats)."""
 
-    def __init__(self, config, params: dict, norm_stats, source: str, notes: list[str]):
-        self.config = config
-        self.params = params
-        self.norm_stats = norm_stats
-        self.source = source
-        self.notes = notes
-
-    def __repr__(self) -> str:
-        return f"Converted({self.config.name!r} from {self.source})"
+    config: Any  # actjax.config.Config
+    params: dict = dataclasses.field(repr=False)
+    norm_stats: Any = None  # actjax.normalize.NormStats
+    source: str = ""
+    notes: list[str] = dataclasses.field(default_factory=list)
 
 
 def _build_params(canon: Mapping[str, np.ndarray], model_cfg, notes: list[str]) -> dict:
@@ -652,6 +655,8 @@ def from_lerobot(path: str | Path, *, name: str | None = None, variant: str = "a
     canon = canonical_from_lerobot(tensors)
     notes: list[str] = []
     fields = infer_model_fields(canon)
+    if fields["n_vae_encoder_layers"] == 0:  # use_vae=False: no CVAE encoder was trained
+        fields["n_vae_encoder_layers"] = int(cfg.get("n_vae_encoder_layers", 4))
     for ours, theirs in (
         ("hidden_dim", "dim_model"),
         ("chunk", "chunk_size"),
@@ -778,6 +783,8 @@ def from_original(
     canon = canonical_from_original(read_tensors(ckpt))
     notes: list[str] = []
     fields = infer_model_fields(canon)
+    if fields["n_vae_encoder_layers"] == 0:
+        raise ConversionError(f"{ckpt}: no CVAE encoder (encoder.layers.*); not an ACT DETRVAE")
     if "backbone.conv1.weight" not in canon:
         raise ConversionError(
             f"{ckpt}: no ResNet18 backbone (backbones.0.0.body.*) in this checkpoint"

@@ -84,9 +84,9 @@ def build_model(config: Config):
     """Freshly initialised ACT (seeded by train.seed), with pretrained backbone weights if set."""
     from flax import nnx
 
-    from actjax.model import ACT
+    from actjax.model import init_model
 
-    model = ACT(config.model, rngs=nnx.Rngs(config.train.seed))
+    model = init_model(config.model, config.train.seed)
     if config.model.backbone_weights:
         from actjax.convert import load_backbone_weights  # written by the interop package
 

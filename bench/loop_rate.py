@@ -31,6 +31,7 @@ class Args:
     latency_ms: float = 1.0  # emulated USB latency timer (the U2D2 set to 1 ms)
     policy: str = "debug"  # "debug" (actjax state-only policy) or "hold"
     read_samples: int = 500  # back-to-back sync reads for the idle read-time figure
+    max_read_failures: int = 1_000_000  # consecutive failures before the loop gives up
     json: Path | None = None
     plot: Path | None = None
 
@@ -84,7 +85,10 @@ def main(args: Args) -> dict:
             reads.append((time.perf_counter() - t) * 1e3)
             time.sleep(0.002)
         bus.reset_freshness()
-        loop = ControlLoop(bus, policy, hz=args.hz, park=False, watchdog_20ms=10)
+        # a bench counts read failures instead of stopping on them (the loop's default stops
+        # after 5 in a row, which a heavily shared host can produce)
+        loop = ControlLoop(bus, policy, hz=args.hz, park=False, watchdog_20ms=25,
+                           max_read_failures=args.max_read_failures)
         if hasattr(policy, "warmup"):
             policy.warmup(loop.observation(bus.read_state()))
         box = {}
@@ -102,7 +106,8 @@ def main(args: Args) -> dict:
     result = {
         "machine": machine(), "load_start": load_start, "load_end": loadavg(),
         "policy": policy_desc, "seconds": args.seconds, "hz": args.hz, "latency_ms": args.latency_ms,
-        "loop_end": report.reason, **s,
+        "loop_end": report.reason, "measured_s": float(np.ptp(loop.stats.starts)) if loop.stats.starts else 0.0,
+        **s,
         "idle_sync_read_ms_p50": float(np.percentile(reads, 50)), "idle_sync_read_ms_p99": float(np.percentile(reads, 99)),
         "idle_sync_read_failures": args.read_samples - len(reads),
     }
@@ -120,7 +125,7 @@ def markdown(r: dict) -> str:
         "| duration | policy | achieved Hz | period err p50 / p99 / max (ms) | missed deadlines | "
         "sync read in loop p50 / p99 (ms) | idle sync read p50 / p99 (ms) | policy p50 / p99 (ms) | load (start → end) |\n"
         "|---|---|---|---|---|---|---|---|---|\n"
-        f"| {r['seconds']:.0f} s | {r['policy']} | {r['achieved_hz']:.3f} | {r['period_err_ms_p50']:.2f} / "
+        f"| {r['measured_s']:.0f} s ({r['loop_end']}) | {r['policy']} | {r['achieved_hz']:.3f} | {r['period_err_ms_p50']:.2f} / "
         f"{r['period_err_ms_p99']:.2f} / {r['period_err_ms_max']:.2f} | {r['missed_deadlines']} of {r['ticks']} | "
         f"{r['read_ms_p50']:.2f} / {r['read_ms_p99']:.2f} | {r['idle_sync_read_ms_p50']:.2f} / "
         f"{r['idle_sync_read_ms_p99']:.2f} | {r['policy_ms_p50']:.2f} / {r['policy_ms_p99']:.2f} | "

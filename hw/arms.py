@@ -181,7 +181,20 @@ def _wx250s() -> ArmConfig:
 
 VX300S_FOLLOWER = _vx300s()
 WX250S_LEADER = _wx250s()
-ARMS = {a.name: a for a in (VX300S_FOLLOWER, WX250S_LEADER)}
+
+
+def _vx300s_sim() -> ArmConfig:
+    """The follower as sim/ models it (sim/assets/vx300s.xml): the gripper is a hinge with
+    0 = pads together and 1.6 = open, instead of the real arm's 0.6197..1.6214 joint range.
+    For the MuJoCo-backed emulator and policies trained in sim; not for the real arm."""
+    base = _vx300s()
+    gripper = GripperRange(open=1.6, close=0.0)
+    return dataclasses.replace(base, name="vx300s_sim", gripper=gripper,
+                               joints=_joints(base.servos, gripper, {2: 3, 4: 5}))
+
+
+VX300S_SIM = _vx300s_sim()
+ARMS = {a.name: a for a in (VX300S_FOLLOWER, WX250S_LEADER, VX300S_SIM)}
 
 
 def leader_to_follower(leader_q: np.ndarray, leader: ArmConfig = WX250S_LEADER,

@@ -273,8 +273,14 @@ class DynamixelBus:
     def torque_on(self, watchdog_20ms: int = 0) -> None:
         """Goal := present for every master (no jump), torque on all servos, then the Bus Watchdog
         (units of 20 ms, 0 = off) so the servos stop by themselves if this host stops talking."""
-        for joint in self.arm.joints:
-            self.write_checked(joint.master_id, ct.GOAL_POSITION, self.read(joint.master_id, ct.PRESENT_POSITION))
+        for j, joint in enumerate(self.arm.joints):
+            # a limp arm can rest a few ticks past a limit; the servo refuses such a goal
+            present = self.read(joint.master_id, ct.PRESENT_POSITION)
+            goal = int(np.clip(present, self.tick_lo[j], self.tick_hi[j]))
+            if abs(goal - present) > self.step_ticks[j]:
+                raise BusError(f"{self.arm.name}: {joint.name} rests at {present} ticks, far outside its limits "
+                               f"[{self.tick_lo[j]}, {self.tick_hi[j]}]; move it inside by hand before torque-on")
+            self.write_checked(joint.master_id, ct.GOAL_POSITION, goal)
         for dxl_id in self.ids:
             self.write_checked(dxl_id, ct.TORQUE_ENABLE, 1)
         for dxl_id in self.ids:

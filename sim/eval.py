@@ -222,6 +222,9 @@ def outcomes(task, states) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     modes = names[np.asarray(task.mode_of(states.info))]
     success = {k: np.asarray(v) for k, v in states.metrics.items()
                if k.startswith("success") and np.asarray(v).dtype == bool}
+    if "success_1" in success:  # plug insertion: "success" already means within <= 2 attempts
+        success["success_1attempt"] = success.pop("success_1")
+        success["success_2attempt"] = success["success"]
     return modes, success
 
 
@@ -454,6 +457,8 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     import tyro
     from rich.console import Console
 
+    from actjax.checkpoint import CheckpointError
+
     args = tyro.cli(Args, args=argv)
     if args.episodes < 1:
         raise SystemExit("--episodes must be >= 1")
@@ -461,7 +466,7 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     try:
         res = evaluate_checkpoint(args.checkpoint, task=args.task, episodes=args.episodes,
                                   seed=args.seed, step=args.step)
-    except EvalError as e:
+    except (EvalError, CheckpointError) as e:
         console.print(f"[red]error:[/red] {e}")
         raise SystemExit(2) from None
     roll = res.rollouts

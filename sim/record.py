@@ -32,6 +32,9 @@ from sim.tasks import TASKS, make
 from sim.teleop import make_teleop
 
 CHUNK = 25  # control steps per compiled scan call (0.5 s at 50 Hz)
+# Root seeds of recordings stay below this; sim.eval draws evaluation episodes from roots >= it,
+# so a policy is never evaluated on the worlds it was trained on.
+RECORD_SEED_LIMIT = 2**20
 
 
 class Rollout:
@@ -208,6 +211,9 @@ def main(argv=None) -> dict:
     p.add_argument("--plot", action="store_true", help="save <out>/cue_<task>.png")
     p.add_argument("--append", action="store_true", help="add to an existing dataset of the same task")
     a = p.parse_args(argv)
+    if not 0 <= a.seed < RECORD_SEED_LIMIT:
+        p.error(f"--seed must be in [0, {RECORD_SEED_LIMIT}); larger root seeds are reserved for "
+                "evaluation episodes (sim.eval)")
     if not 0 <= a.seed < 2**20:  # sim.eval draws evaluation episodes from root seeds >= 2**20
         p.error("--seed must be in [0, 2**20) so demos never share reset keys with sim.eval's episodes")
     out = a.out if a.out is not None else Path("data/sim") / a.task

@@ -192,14 +192,19 @@ def print_table(rows: Sequence[Row], title: str | None = None) -> None:
 def markdown_table(rows: Sequence[Row], metric: str = "success") -> str:
     """Paper-style table: one row per variant, one column per (task, mode [, metric]).
 
-    For tasks with extra metrics (plug insertion's 1-attempt and ≤2-attempt success) each metric
-    gets its own column; `metric` picks the one used where a task has only "success".
+    Tasks with their own success metrics (plug insertion's 1-attempt and ≤2-attempt success) get
+    one column per such metric; the others show `metric`.
     """
     variants = list(dict.fromkeys(r.variant for r in rows))
+    # A task with its own metrics (plug insertion's 1-attempt / <=2-attempt) shows those instead.
+    task_metrics: dict[str, set[str]] = {}
+    for r in rows:
+        task_metrics.setdefault(r.task, set()).add(r.metric)
+    shown = {t: (ms - {metric}) or {metric} for t, ms in task_metrics.items()}
     columns: list[tuple[str, str, str]] = []
     for r in rows:
         col = (r.task, r.mode, r.metric)
-        if col not in columns and (r.metric == metric or r.task == "plug_insert"):
+        if col not in columns and r.metric in shown[r.task]:
             columns.append(col)
     cells = {(r.variant, r.task, r.mode, r.metric): r.cell() for r in rows}
 

@@ -61,7 +61,9 @@ def wrench_jax(mj_model: mujoco.MjModel, qpos7, effort7, mjx_model: mjx.Model | 
     rb = robot_lib.Robot.from_model(mj_model)
     d = mjx.make_data(mx)
     d = d.replace(qpos=rb.full_qpos(mj_model.qpos0, jnp.asarray(qpos7, jnp.float32)))
-    d = mjx.forward(mx, d)
+    # only what the Jacobian and the gravity torque need (no collision / constraint solve)
+    d = mjx.com_pos(mx, mjx.kinematics(mx, d))
+    d = mjx.rne(mx, mjx.com_vel(mx, d))  # qvel = 0: qfrc_bias is the gravity torque
     body = int(mj_model.site_bodyid[rb.tcp_site])
     jacp, jacr = mjx.jac(mx, d, d.site_xpos[rb.tcp_site], body)  # (nv, 3) each
     cols = rb.arm_dof_adr

@@ -62,6 +62,17 @@ def follower_bus(name: str = "follower", **backend) -> dict:
     return {"name": name, "arm": "vx300s_follower", "backend": backend or {"kind": "first_order"}}
 
 
+def mujoco_follower_bus(task: str = "foam_stop", seed: int = 0, q0=None, name: str = "follower") -> dict:
+    """The follower backed by sim/'s MuJoCo ViperX-300s in a task scene (gripper in sim's range)."""
+    # default start: the sleep pose (folded, shoulder on its limit): with torque off the
+    # simulated arm falls under gravity like the real one, so it should start where it rests
+    from hw.arms import VX300S_SIM
+
+    q0 = [*VX300S_SIM.sleep_pose, VX300S_SIM.gripper.close] if q0 is None else q0
+    backend = {"kind": "mujoco", "task": task, "seed": seed, "q0": [float(v) for v in q0]}
+    return {"name": name, "arm": "vx300s_sim", "backend": backend}
+
+
 def leader_bus(name: str = "leader", amp=(0.4, 0.3, 0.3, 0.3, 0.3, 0.4, 0.4), freq_hz=0.25) -> dict:
     """A leader arm that an 'operator' moves: limp joints follow sines around a mid pose."""
     center = [0.0, -0.6, 0.6, 0.0, 0.3, 0.0, 0.39]
@@ -83,9 +94,13 @@ class EmulatorProcess:
         self.proc = None
         self.ports: dict[str, str] = {}
         self.client: EmulatorClient | None = None
+        self.control_path: str | None = None
         self._tmp = None
 
     def start(self) -> EmulatorProcess:
+        if any(b.get("backend", {}).get("kind") == "mujoco" for b in self.spec["buses"]):
+            # importing sim + jax and compiling the task's metrics takes a while on a busy CPU
+            self.start_timeout_s = max(self.start_timeout_s, 180.0)
         self._tmp = tempfile.TemporaryDirectory(prefix="dxl-emu-")
         control = os.path.join(self._tmp.name, "control.sock")
         self.proc = subprocess.Popen(
@@ -98,7 +113,11 @@ class EmulatorProcess:
             r, _, _ = select.select([self.proc.stdout], [], [], 0.1)
             if r:
                 line = self.proc.stdout.readline()
-                break
+                if line.startswith('{"ports"'):
+                    break  # other lines are libraries talking (e.g. MuJoCo's warp notice)
+                if not line:
+                    break
+                line = ""
             if self.proc.poll() is not None:
                 break
         if not line:
@@ -107,6 +126,7 @@ class EmulatorProcess:
             raise RuntimeError(f"servo emulator did not start: {err.strip() or 'timed out'}")
         info = json.loads(line)
         self.ports = info["ports"]
+        self.control_path = info["control"]  # for other processes (hw.deploy --env-state emulator:...)
         self.client = EmulatorClient(info["control"])
         return self
 

@@ -44,7 +44,7 @@ def make_backend(arm: arms_mod.ArmConfig, spec: dict):
     if kind == "mujoco":
         from hw.emulator.mujoco_backend import MujocoJoints  # imports sim lazily
 
-        return MujocoJoints(q0, **{k: v for k, v in spec.items() if k not in ("kind", "q0")})
+        return MujocoJoints(spec.get("q0"), **{k: v for k, v in spec.items() if k not in ("kind", "q0")})
     raise ValueError(f"unknown backend kind {kind!r}; choose first_order, scripted or mujoco")
 
 

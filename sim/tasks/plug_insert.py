@@ -43,8 +43,8 @@ PAD_HALF = 0.012  # closed finger block half width around the TCP [m]
 
 @dataclasses.dataclass(frozen=True)
 class PlugInsertConfig(base.TaskConfig):
-    episode_seconds: float = 8.0
-    start_tcp: tuple[float, float, float] = (0.28, 0.0, 0.14)
+    episode_seconds: float = 9.0
+    start_tcp: tuple[float, float, float] = (0.32, 0.0, 0.12)
     center: tuple[float, float] = (0.36, 0.0)  # socket, uniform box around it [m]
     half_range: tuple[float, float] = (0.03, 0.05)
     yaw_range: float = 0.3  # rad
@@ -181,8 +181,10 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     residual_good: tuple[float, float] = (0.005, 0.02)  # rad
     residual_bad: tuple[float, float] = (0.09, 0.14)  # rad
     press_depth: tuple[float, float] = (0.025, 0.035)  # leader below the noticed contact [m]
-    press_patience_s: float = 0.6  # pressing this long at full depth without insertion = jammed
-    seated_drop: float = 0.007  # the fingertips seen this far below the contact = plug went in [m]
+    press_patience_s: float = 0.4  # pressing this long at full depth without insertion = jammed
+    seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
+    ease_back_speed: float = 0.01  # m/s, the hand backs off once the plug looks upright
+    ease_back_ticks: int = 10
     retreat: float = 0.05  # m
     steer_gain: float = 0.15  # per tick, leader correction toward putting the follower on target
     settle_tol: float = 0.003  # m, the follower is "there" within this
@@ -207,7 +209,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                 "residual_retry": teleop_lib.draw(r[4], c.residual_good),
                 "push_speed": teleop_lib.draw(r[5], c.push_speed),
                 "press_depth": teleop_lib.draw(jax.random.fold_in(r[5], 1), c.press_depth),
-                "attempt": jnp.int32(0)}
+                "attempt": jnp.int32(0), "side": jnp.float32(1.0)}
 
     def steer(self, ts, f, target, speed, mask=(1.0, 1.0, 1.0)):
         """Leader TCP moved so that the *follower* approaches `target` (the operator corrects by
@@ -224,7 +226,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         u = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])  # the socket's x axis: the lean direction
         face = jnp.float32(self.task.mj_model.body("socket").pos[2])
         above = face + PLUG_HEIGHT + c.approach_clearance
-        sgn = jnp.where(tilt >= 0, 1.0, -1.0)
+        sgn = jnp.where(tilt >= 0, 1.0, -1.0)  # the side the top leans to, now
+        side = p["side"]  # the side the current push started from (fixed during the push)
         f = ts.follower_hist[-1]
         f_local = jnp.dot(f[:2] - center, u)
         f_lateral = jnp.linalg.norm(f[:2] - center - u * f_local)
@@ -243,12 +246,19 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         # follower's pads are where an upright plug's side is
         upright = PLUG_HALF[0] + PAD_HALF - 0.0005
         speed = p["push_speed"] * jnp.clip(jnp.abs(tilt) / 0.15, 0.3, 1.0)
-        looks_upright = (sgn * tilt <= residual) | (sgn * f_local <= upright)
-        holding = ts.notice_tick >= 0  # decided; the reaction time runs while the hand stops
-        step_xy = jnp.where(holding, 0.0, -sgn * speed * dt) * u
+        looks_upright = (side * tilt <= residual) | (side * f_local <= upright)
+        # once decided, the hand eases back while the reaction time runs (the follower, lagging
+        # under the push, would otherwise catch up and push past upright)
+        holding = ts.notice_tick >= 0
+        back = jnp.where(ts.tick - ts.notice_tick <= c.ease_back_ticks, c.ease_back_speed, 0.0)
+        step_xy = jnp.where(holding, side * back * dt, -side * speed * dt) * u
         tcp_push = ts.tcp.at[:2].add(step_xy)
         # LIFT / OVER: up, then above the plug's top
-        tcp_lift = self.steer(ts, f, f.at[2].set(above), p["move_speed"], (0.0, 0.0, 1.0))
+        # LIFT: up and away from the plug's side (not dragging it further over)
+        goal_lift = jnp.concatenate([center + u * side * (upright + c.side_clearance + 0.005),
+                                     above[None]])
+        tcp_lift = self.steer(ts, f, goal_lift, p["move_speed"])
+        tcp_retry = self.steer(ts, f, f.at[2].set(above), p["move_speed"], (0.0, 0.0, 1.0))
         goal_over = jnp.concatenate([center, above[None]])
         tcp_over = self.steer(ts, f, goal_over, p["move_speed"])
         # DESCEND: onto the top, still centring by eye, until the fingertips are seen to stop
@@ -256,9 +266,10 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         tcp_desc = tcp_desc.at[2].add(-p["descend_speed"] * dt)
         ts_w, react = self.watch_descent(ts, p["descend_speed"])
         # PRESS: keep pushing the leader below the top
-        press_z = ts.anchor[2] - p["press_depth"]
+        top = face + PLUG_HEIGHT  # where the upright plug's top is seen
+        press_z = jnp.minimum(ts.anchor[2], top) - p["press_depth"]
         tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - p["descend_speed"] * dt))
-        went_in = (f[2] < ts.anchor[2] - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
+        went_in = (f[2] < top - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
             jnp.abs(f_local) < PLUG_HALF[0])
         # RETREAT: straight up and stay
         tcp_up = self.steer(ts, f, f.at[2].set(above + c.retreat), p["move_speed"], (0.0, 0.0, 1.0))
@@ -266,7 +277,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         tcp = jnp.select(
             [ph == TO_SIDE, ph == SIDE_DOWN, ph == PUSH, ph == LIFT, ph == OVER, ph == DESCEND,
              ph == PRESS, ph == RETRY],
-            [tcp_side, tcp_down, tcp_push, tcp_lift, tcp_over, tcp_desc, tcp_press, tcp_lift],
+            [tcp_side, tcp_down, tcp_push, tcp_lift, tcp_over, tcp_desc, tcp_press, tcp_retry],
             tcp_up)
         # the push's "looks upright", the descent's stall and the press's "went in" each start the
         # operator's reaction timer
@@ -298,4 +309,6 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         changed = ts.phase != ph
         ts = self.reset_watch(ts, changed)
         retry = changed & (ph == RETRY)
-        return ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32)})
+        start_push = changed & (ph == TO_SIDE)
+        return ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32),
+                                  "side": jnp.where(start_push, sgn, side)})

@@ -151,7 +151,9 @@ def fixture_obs(fixture, config) -> dict:
     return obs
 
 
-@pytest.fixture(scope="module", params=["state", "cam"])
+# state: state + env_state (LeRobot needs an image or an env state); cam: one 64x96 camera;
+# prenorm: pre-norm layers and 2 decoder layers, of which LeRobot feeds the last to the head.
+@pytest.fixture(scope="module", params=["state", "cam", "prenorm"])
 def lerobot_case(request, tmp_path_factory):
     case = request.param
     folder = write_lerobot_folder(case, tmp_path_factory.mktemp(f"lerobot_{case}"))
@@ -162,17 +164,25 @@ def test_lerobot_config_is_inferred(lerobot_case):
     case, _, fixture, conv = lerobot_case
     m = conv.config.model
     assert (m.hidden_dim, m.n_heads, m.ff_dim, m.chunk, m.latent_dim) == (32, 4, 64, 8, 8)
-    assert (m.n_encoder_layers, m.n_vae_encoder_layers, m.n_decoder_layers) == (2, 2, 1)
-    assert (m.joint_dim, m.action_dim, m.effort_dim) == (7, 7, 0)
-    assert not m.shared_state_proj and not m.pre_norm
-    if case == "cam":
-        assert m.camera_names == ("top",) and m.image_size == (64, 96) and m.env_state_dim == 0
-    else:
-        assert m.camera_names == () and m.env_state_dim == 5
-    assert conv.config.variant.value == "act"
-    assert (
-        conv.config.runtime.temporal_ensemble is False and conv.config.runtime.n_action_steps == 8
+    assert (m.n_encoder_layers, m.n_vae_encoder_layers) == (2, 2)
+    assert not m.shared_state_proj and m.effort_dim == 0
+    want = {
+        "state": dict(joints=7, actions=7, env=5, cams=(), pre_norm=False, dec=(1, "first")),
+        "cam": dict(joints=7, actions=7, env=0, cams=("top",), pre_norm=False, dec=(1, "first")),
+        "prenorm": dict(joints=6, actions=5, env=3, cams=(), pre_norm=True, dec=(2, "last")),
+    }[case]
+    assert (m.joint_dim, m.action_dim, m.env_state_dim) == (
+        want["joints"],
+        want["actions"],
+        want["env"],
     )
+    assert m.camera_names == want["cams"] and m.pre_norm == want["pre_norm"]
+    assert (m.n_decoder_layers, m.decoder_output) == want["dec"]
+    if m.camera_names:
+        assert m.image_size == (64, 96)
+    assert conv.config.variant.value == "act"
+    rt = conv.config.runtime
+    assert rt.temporal_ensemble is False and rt.n_action_steps == 8
 
 
 def test_lerobot_chunk_and_posterior_parity(lerobot_case):
@@ -455,3 +465,24 @@ def test_cli_original_run_folder_round_trips(original_files, tmp_path):
     assert config == conv.config and norm == conv.norm_stats
     assert jax.tree.all(jax.tree.map(np.array_equal, params, conv.params))
     assert "first" in (out / convert.SOURCE_FILE).read_text()  # the note on decoder layers 2..7
+
+
+def test_lerobot_without_vae_keeps_inference_weights(tmp_path):
+    """use_vae=False policies have no CVAE encoder; everything inference reads is converted."""
+    from safetensors.numpy import load_file
+
+    folder = write_lerobot_folder("state", tmp_path / "full")
+    conv = convert.from_lerobot(folder)
+    d = tmp_path / "novae"
+    d.mkdir()
+    for f in folder.iterdir():
+        (d / f.name).write_bytes(f.read_bytes())
+    tensors = load_file(str(folder / "model.safetensors"))
+    kept = {k: v for k, v in tensors.items() if not k.startswith("model.vae_encoder")}
+    save_file(kept, str(d / "model.safetensors"))
+    novae = convert.from_lerobot(d)
+    assert any("use_vae=False" in n for n in novae.notes)
+    assert novae.config.model == conv.config.model
+    for key in {k for k in conv.params if not k.startswith("vae_encoder")}:
+        same = jax.tree.map(np.array_equal, novae.params[key], conv.params[key])
+        assert jax.tree.all(same), key

@@ -25,7 +25,7 @@ def test_every_variant_builds(variant, tiny):
         graphdef, state = abstract_model(cfg.model)
         paths = _paths(state)
         assert any(p.startswith("backbone/") for p in paths) == bool(cfg.model.camera_names)
-        width = state["robot_state_input_proj"]["kernel"].value.shape[0]
+        width = state["robot_state_input_proj"]["kernel"].shape[0]
         assert width == (14 if Variant(variant).uses_effort else 7)  # qpos (+ effort) -> hidden
 
 
@@ -186,7 +186,8 @@ def test_decoder_output_first_ignores_later_layers(build, tiny):
         built = build(tiny(decoder_output=mode).model)
         a, _ = built.forward(built.state, obs)
         pure = nnx.to_pure_dict(built.state)
-        pure["decoder"]["layers"][1]["linear2"]["bias"] = pure["decoder"]["layers"][1]["linear2"]["bias"] + 1.0
+        layer2 = pure["decoder"]["layers"][1]["linear2"]
+        layer2["kernel"] = layer2["kernel"] * 3.0  # (a constant bias shift would vanish in LayerNorm)
         state = jax.tree.map(lambda x: x, built.state)
         nnx.replace_by_pure_dict(state, pure)
         b, _ = built.forward(state, obs)

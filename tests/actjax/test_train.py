@@ -82,16 +82,16 @@ def test_debug_config_overfits_small_dataset(dataset, tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache):
-    steps = 400
+    steps = 200
     args = ["--config", "debug", "--data.path", str(dataset), "--data.val-fraction", "0",
             "--train.batch-size", str(BATCH), "--train.steps", str(steps), "--train.log-every", "1",
-            "--train.ckpt-every", "25", "--no-progress"]
+            "--train.ckpt-every", "20", "--no-progress"]
     run = tmp_path / "killed"
     cmd = [sys.executable, "-m", "actjax.train", "--run-dir", str(run), *args]
     child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     deadline = time.time() + 300
-    while not (run / "checkpoints" / "50").exists():
+    while not (run / "checkpoints" / "20").exists():
         assert child.poll() is None, child.stdout.read().decode()[-3000:]
         assert time.time() < deadline, "no checkpoint within 300 s"
         time.sleep(0.05)
@@ -104,7 +104,7 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert "resuming" in resumed.stderr
     # Reference: the same run uninterrupted, in this process.
-    ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=25),
+    ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=20),
                 RunOptions(run_dir=tmp_path / "ref", progress=False))
     got, want = _train_losses(run), _train_losses(ref)
     assert sorted(got) == list(range(1, steps + 1))

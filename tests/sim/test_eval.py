@@ -9,6 +9,7 @@ the teleoperator, the replay of its leader commands, and a constant-action (brok
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
 
@@ -21,40 +22,96 @@ from sim import eval as sim_eval
 from sim.tasks import TASKS
 from sim.tasks import make as make_task
 
-M = 6  # teleop episodes per task; the batch is 2*M (teleop | constant action)
+M = 6  # teleop episodes per task; the batch is teleop | constant action [| policy]
+P = 3  # policy-in-the-loop episodes (foam_stop only)
 HOME = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.0], np.float32)  # arm folded up, clear of objects
+TELEOP, TABLE, POLICY = 0, 1, 2
 
 
-class TeleopOrTable:
-    """Teleop in the loop where params["use_teleop"], else the row of params["table"] (N, T, 7)."""
+class Harness:
+    """Per episode (params["source"]): the scripted teleoperator in the loop, a row of the action
+    table params["table"] (N, T, 7) played open loop, or a policy controller. All run every step
+    and jnp.where picks, so one compiled program serves every combination."""
 
-    def __init__(self, task):
+    def __init__(self, task, policy_ctrl=None):
         self.teleop = sim_eval.ScriptedController(task)
         self.replay = sim_eval.ReplayController()
+        self.policy = policy_ctrl
 
     def init(self, batch_size):
         raise TypeError("use init_from_states")
 
     def init_from_states(self, states):
-        return self.teleop.init_from_states(states), self.replay.init(None)
+        n = states.obs["qpos"].shape[0]
+        pc = self.policy.init(n) if self.policy is not None else ()
+        return self.teleop.init_from_states(states), self.replay.init(n), pc
 
     def step(self, params, carry, obs):
-        tc, t = carry
-        tc, a_tel = self.teleop.step(None, tc, obs)
+        tc, t, pc = carry
+        tc, action = self.teleop.step(None, tc, obs)
         t, a_rep = self.replay.step(params["table"], t, obs)
-        return (tc, t), jnp.where(params["use_teleop"][:, None], a_tel, a_rep)
+        action = jnp.where((params["source"] == TABLE)[:, None], a_rep, action)
+        if self.policy is not None:
+            pobs = {k: obs[k] for k in ("qpos", "effort", "env_state")}
+            pc, a_pol = self.policy.step(params["policy"], pc, pobs)
+            action = jnp.where((params["source"] == POLICY)[:, None], a_pol, action)
+        return (tc, t, pc), action
 
 
 @dataclasses.dataclass
 class TaskRuns:
     teleop_success: np.ndarray  # (M,)
     replay_success: np.ndarray  # (M,)
-    constant_success: np.ndarray  # (2M,)
+    constant_success: np.ndarray  # (2M,): both runs
     metric_names: list[str]
+    traces: dict  # run 1, (N, T, ...)
+    policy_run: Path | None = None
+
+
+def _tiny_config(cameras=()):
+    from actjax.config import state_only
+
+    cfg = state_only("foam_stop", "act_o_tau", env_state_dim=3,
+                     model=dict(hidden_dim=32, ff_dim=64, n_heads=2, n_encoder_layers=1,
+                                n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=8,
+                                chunk=8, dropout=0.0, image_size=(64, 64)),
+                     runtime=dict(temporal_ensemble=True, ensemble_k=0.01))
+    if cameras:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, camera_names=cameras))
+    return cfg
+
+
+def _near_home_stats(cfg):
+    """Stats that keep a random policy's actions within ~0.05 rad of the folded-up pose."""
+    from actjax.normalize import NormStats
+
+    z, o = np.zeros(7), np.ones(7)
+    return NormStats({"qpos": (HOME, o), "effort": (z, o * 5), "env_state": (np.zeros(3), np.ones(3)),
+                      "action": (HOME, o * 0.05)})
+
+
+def _save_run(tmp_path, cfg, stats, name="run", random=True):
+    """A run folder with one checkpoint; random init, or zeros (cheap for big camera models)."""
+    from flax import nnx
+
+    from actjax import checkpoint
+    from actjax.model import ACT, abstract_model
+
+    run = tmp_path / name
+    if random:
+        params = nnx.to_pure_dict(nnx.state(ACT(cfg.model, rngs=nnx.Rngs(0))))
+    else:
+        params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype),
+                              nnx.to_pure_dict(abstract_model(cfg.model)[1]))
+    mgr = checkpoint.make_manager(run)
+    checkpoint.save(mgr, 1, params=params, train_state={"step": np.int32(1)},
+                    assets=checkpoint.make_assets(cfg, stats))
+    mgr.close()
+    return run
 
 
 @pytest.fixture(scope="session")
-def task_runs():
+def task_runs(tmp_path_factory):
     """name -> TaskRuns, computed lazily: one compile per task, two runs of it."""
     cache: dict[str, TaskRuns] = {}
 
@@ -63,26 +120,37 @@ def task_runs():
             return cache[name]
         task = make_task(name)
         T = task.episode_steps
-        fn = sim_eval.build_rollout(task, TeleopOrTable(task), T, record=("action",))
+        policy_ctrl, policy_params, run, p = None, None, None, 0
+        if name == "foam_stop":  # the policy rides along in the same program
+            cfg = _tiny_config()
+            run = _save_run(tmp_path_factory.mktemp("policy"), cfg, _near_home_stats(cfg))
+            policy, task_name, _, _ = sim_eval.load_checked(run)
+            assert task_name == "foam_stop"
+            policy_ctrl, policy_params = sim_eval.policy_controller(policy)
+            p = P
+        harness = Harness(task, policy_ctrl)
+        fn = sim_eval.build_rollout(task, harness, T,
+                                    record=("action", "qpos", "effort", "env_state"))
         keys = sim_eval.eval_keys(seed=0, n=M)
-        keys2 = jnp.concatenate([keys, keys])
-        const = np.broadcast_to(HOME, (2 * M, T, 7)).copy()
-        # run 1: teleop on episodes 0..M-1, constant action on a copy of them
-        params = {"table": jnp.asarray(const),
-                  "use_teleop": jnp.asarray(np.arange(2 * M) < M)}
-        compiled = fn.lower(params, keys2).compile()
-        states, traces = compiled(params, keys2)
+        keys_all = jnp.concatenate([keys, keys, sim_eval.eval_keys(seed=1, n=p)])
+        source = np.array([TELEOP] * M + [TABLE] * M + [POLICY] * p)
+        table = np.broadcast_to(HOME, (2 * M + p, T, 7)).copy()
+        # run 1: teleop on episodes 0..M-1, constant action on a copy of them [, the policy]
+        params = {"table": jnp.asarray(table), "source": jnp.asarray(source),
+                  "policy": policy_params}
+        compiled = fn.lower(params, keys_all).compile()
+        states, traces = compiled(params, keys_all)
         _, s1 = sim_eval.outcomes(task, states)
-        leader = np.asarray(traces["action"])[:M]
+        traces = {k: np.asarray(v) for k, v in traces.items()}
         # run 2: replay the teleop's leader commands open loop (same reset keys), constant again
-        table = const.copy()
-        table[:M] = leader
-        params = {"table": jnp.asarray(table), "use_teleop": jnp.zeros(2 * M, bool)}
-        states, _ = compiled(params, keys2)
+        table[:M] = traces["action"][:M]
+        source[:M] = TABLE
+        states, _ = compiled({**params, "table": jnp.asarray(table),
+                              "source": jnp.asarray(source)}, keys_all)
         _, s2 = sim_eval.outcomes(task, states)
         cache[name] = TaskRuns(s1["success"][:M], s2["success"][:M],
-                               np.concatenate([s1["success"][M:], s2["success"][M:]]),
-                               sorted(s1))
+                               np.concatenate([s1["success"][M:2 * M], s2["success"][M:2 * M]]),
+                               sorted(s1), traces, run)
         return cache[name]
 
     return get
@@ -126,48 +194,6 @@ def test_eval_seeds_are_disjoint_from_recording():
 
 
 # ------------------------------------------------------------------------ policy in the loop
-def _tiny_config(cameras=()):
-    from actjax.config import state_only
-
-    cfg = state_only("foam_stop", "act_o_tau", env_state_dim=3,
-                     model=dict(hidden_dim=32, ff_dim=64, n_heads=2, n_encoder_layers=1,
-                                n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=8,
-                                chunk=8, dropout=0.0, image_size=(64, 64)),
-                     runtime=dict(temporal_ensemble=True, ensemble_k=0.01))
-    if cameras:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, camera_names=cameras))
-    return cfg
-
-
-def _near_home_stats(cfg):
-    """Stats that keep a random policy's actions within ~0.05 rad of the folded-up pose."""
-    from actjax.normalize import NormStats
-
-    z, o = np.zeros(7), np.ones(7)
-    return NormStats({"qpos": (HOME, o), "effort": (z, o * 5), "env_state": (np.zeros(3), np.ones(3)),
-                      "action": (HOME, o * 0.05)})
-
-
-def _save_run(tmp_path, cfg, stats, name="run", random=True):
-    """A run folder with one checkpoint; random init, or zeros (cheap for big camera models)."""
-    from flax import nnx
-
-    from actjax import checkpoint
-    from actjax.model import ACT, abstract_model
-
-    run = tmp_path / name
-    if random:
-        params = nnx.to_pure_dict(nnx.state(ACT(cfg.model, rngs=nnx.Rngs(0))))
-    else:
-        params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype),
-                              nnx.to_pure_dict(abstract_model(cfg.model)[1]))
-    mgr = checkpoint.make_manager(run)
-    checkpoint.save(mgr, 1, params=params, train_state={"step": np.int32(1)},
-                    assets=checkpoint.make_assets(cfg, stats))
-    mgr.close()
-    return run
-
-
 def _reference_ensemble(chunks: np.ndarray, k: float) -> np.ndarray:
     """ACT's temporal ensembling as in the original implementation (all_time_actions buffer).
 
@@ -187,30 +213,32 @@ def _reference_ensemble(chunks: np.ndarray, k: float) -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_in_scan_temporal_ensembling_equals_runtime(tmp_path):
+def test_in_scan_temporal_ensembling_equals_runtime(task_runs):
+    """The policy's actions inside the evaluation scan equal ACT's temporal ensembling computed
+    by the runtime (Policy.load + infer_chunk, outside any scan) on the same observations."""
     from actjax.policy import Policy
 
-    cfg = _tiny_config()
-    stats = _near_home_stats(cfg)
-    run = _save_run(tmp_path, cfg, stats)
-    policy, task_name, _, _ = sim_eval.load_checked(run)
-    assert task_name == "foam_stop"
-    task = make_task("foam_stop", episode_seconds=0.5)  # 25 steps: long enough to fill the buffer
-    res = sim_eval.evaluate_controller(
-        task, policy.controller(), policy.params, episodes=3, seed=5, variant="act_o_tau",
-        obs_keys=sim_eval.obs_keys_for(cfg), record=("action", "qpos", "effort", "env_state"),
-        show_progress=False)
-    tr = res.traces
+    runs = task_runs("foam_stop")
+    tr = {k: v[2 * M:] for k, v in runs.traces.items()}  # the policy episodes
     T = tr["action"].shape[1]
-    assert T == task.episode_steps and np.isfinite(tr["action"]).all()
-    runtime = Policy.load(run)
+    runtime = Policy.load(runs.policy_run)
     chunks = np.stack([runtime.infer_chunk({k: tr[k][:, t] for k in ("qpos", "effort", "env_state")})
                        for t in range(T)])
-    want = np.moveaxis(_reference_ensemble(chunks, cfg.runtime.ensemble_k), 0, 1)
+    want = np.moveaxis(_reference_ensemble(chunks, runtime.config.runtime.ensemble_k), 0, 1)
     np.testing.assert_allclose(tr["action"], want, atol=2e-5, rtol=1e-5)
-    # ensembling really averages: after the first step the action differs from the newest chunk's head
+    # ensembling really averages: later actions differ from the newest chunk's first entry
     assert np.abs(tr["action"][:, 5] - chunks[5][:, 0]).max() > 1e-6
-    assert res.rollouts.force_x is not None and res.rollouts.force_x.shape == (3, T)
+
+
+@pytest.mark.slow
+def test_foam_force_proxy_sees_the_contact(task_runs):
+    """Fₓ in the TCP frame (tool axis) is ~0 in free space and positive when pressing the foam."""
+    runs = task_runs("foam_stop")
+    tr = runs.traces
+    fx_tel = sim_eval.ee_force_x(tr["qpos"][:M], tr["effort"][:M])
+    fx_const = sim_eval.ee_force_x(tr["qpos"][M:2 * M], tr["effort"][M:2 * M])
+    end_tel, end_const = fx_tel[:, -50:].mean(), np.abs(fx_const[:, -50:]).mean()
+    assert end_tel > 0.3 and end_tel > 3 * end_const, (end_tel, end_const)
 
 
 def test_camera_checkpoint_on_state_only_task_is_refused(tmp_path):
@@ -237,3 +265,16 @@ def test_resolve_run_latest_and_missing(tmp_path):
     assert sim_eval.resolve_run("latest", runs_root=tmp_path).name == "b-2"
     with pytest.raises(sim_eval.EvalError, match="does not exist"):
         sim_eval.resolve_run(tmp_path / "nope")
+
+
+def test_registered_sim_configs_match_the_tasks():
+    from actjax.config import get_config
+    from actjax.configs_sim import SIM_TASK_ENV_STATE_DIM
+
+    for name in TASKS:
+        assert SIM_TASK_ENV_STATE_DIM[name] == TASKS[name].env_state_dim, name
+        for variant in ("act", "act_o", "act_tau", "act_o_tau"):
+            cfg = get_config(f"{name}_{variant}")
+            assert cfg.model.camera_names == () and cfg.variant.value == variant
+            sim_eval.check_compatible(cfg, name, TASKS[name])  # no error
+            assert sim_eval.infer_task(cfg, None) == name

@@ -111,11 +111,11 @@ def test_servo_law_latency_limit_and_integral():
     np.testing.assert_allclose(goal, 0.1)
     tau, _ = servo.torque(cfg, st, jnp.full(7, 10.0), jnp.zeros(7), 0.004)
     np.testing.assert_allclose(tau, cfg.torque_limit)  # clipped at the sysID torque limit
-    pi = servo.ServoConfig(ki=(50.0,) * 7)
+    pi = servo.ServoConfig(ki=tuple(5.0 * k for k in servo.ServoConfig().kp))
     st = servo.init_state(jnp.zeros(7))
     for _ in range(100):  # a steady error: the I term makes effort grow beyond kp * error
         tau, st = servo.torque(pi, st, jnp.full(7, 0.001), jnp.zeros(7), 0.004)
-    assert np.all(np.asarray(tau) > np.asarray(pi.kp) * 0.001 * 1.1)
+    assert np.all(np.asarray(tau) > np.asarray(pi.kp) * 0.001 * 2.5)  # P alone: kp * 0.001
     with pytest.raises(ValueError, match="7 values"):
         servo.ServoConfig(kp=(1.0, 2.0))
 

@@ -1,0 +1,63 @@
+"""End to end: hw.deploy runs a policy trained in simulation on the emulated, MuJoCo-backed arm
+(foam_stop scene) through the real dynamixel-sdk, the emulator's object pose standing in for a
+perception module, and the task's own success metric judging the result.
+
+Needs a trained foam_stop run: $ACTJAX_E2E_RUN, or the newest runs/foam_stop_* folder.
+"""
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("sim.tasks")
+
+
+def _find_run() -> Path | None:
+    if os.environ.get("ACTJAX_E2E_RUN"):
+        return Path(os.environ["ACTJAX_E2E_RUN"])
+    runs = sorted(Path("runs").glob("foam_stop_*/checkpoints"), key=lambda p: p.stat().st_mtime)
+    return runs[-1].parent if runs else None
+
+
+RUN = _find_run()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(RUN is None, reason="no trained foam_stop run (set ACTJAX_E2E_RUN or train one into runs/)")
+def test_deploy_completes_foam_stop_on_emulated_mujoco_arm():
+    import numpy as np
+
+    from hw.deploy import DeployArgs, deploy
+    from hw.emulator import EmulatorProcess
+    from hw.emulator.process import mujoco_follower_bus
+    from sim import tasks as sim_tasks
+
+    task = sim_tasks.make("foam_stop")
+    start = np.asarray(task.start_command(None), dtype=float)
+    with EmulatorProcess([mujoco_follower_bus("foam_stop", seed=1)], latency_ms=1.0) as emu:
+        seen, stop = [], threading.Event()
+
+        def watch():  # the experimenter: task metrics while the policy runs
+            from hw.emulator.process import EmulatorClient
+
+            c = EmulatorClient(emu.control_path)
+            while not stop.is_set():
+                seen.append(c.call("backend", bus="follower")["metrics"])
+                time.sleep(0.05)
+            c.close()
+
+        th = threading.Thread(target=watch, daemon=True)
+        th.start()
+        result = deploy(DeployArgs(checkpoint=RUN, port=emu.ports["follower"], arm="vx300s_sim",
+                                   seconds=task.config.episode_seconds, start_pose=tuple(start),
+                                   env_state=f"emulator:{emu.control_path}", approach_speed=0.5,
+                                   watchdog_20ms=25))
+        stop.set()
+        th.join()
+    assert result["reason"] == "completed", result
+    assert result["torque_off_failed"] == []
+    assert any(m.get("success") for m in seen), f"foam_stop never succeeded; last metrics {seen[-1:]}"
+    assert not any(m.get("pushed_through") for m in seen)

@@ -1,0 +1,47 @@
+"""python -m sim.record: episodes in the EpisodeStore match the simulated demos; plot; errors."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import BATCH, SEED
+
+from actjax.dataset import DatasetError, EpisodeStore
+from sim import record
+
+pytestmark = pytest.mark.slow
+
+
+def test_record_writes_the_demos(demos, tmp_path):
+    out = tmp_path / "foam"
+    argv = ["--task", "foam_stop", "--episodes", str(BATCH), "--batch", str(BATCH),
+            "--seed", str(SEED), "--out", str(out), "--plot"]
+    summary = record.main(argv)  # reuses the session's compiled rollout (same task and batch)
+    d = demos("foam_stop")
+    store = EpisodeStore.open(out)
+    assert len(store) == BATCH
+    assert store.meta.task == "foam_stop" and store.meta.fps == 50.0 and store.meta.env_state_dim == 3
+    for i in (0, BATCH - 1):
+        ep = store[i]
+        assert ep.follower_qpos.shape == (d["task"].episode_steps, 7)
+        np.testing.assert_array_equal(ep.leader_qpos, d["traj"]["leader_qpos"][i])
+        np.testing.assert_array_equal(ep.follower_effort, d["traj"]["follower_effort"][i])
+        assert ep.labels["height_mode"] == d["modes"][i]
+        assert ep.labels["mode"] == d["task"].mode_names[d["modes"][i]]
+        assert ep.success == bool(d["metrics"]["success"][i])
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["success"] == pytest.approx(float(d["metrics"]["success"].mean()))
+    assert sum(v["episodes"] for v in saved["per_mode"].values()) == BATCH
+    png = out / "cue_foam_stop.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and summary["plot"] == str(png)
+    with pytest.raises(DatasetError, match="already exists"):
+        record.main(argv)  # never overwrites a dataset
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(SystemExit):
+        record.main(["--task", "foam_stop", "--seed", str(record.RECORD_SEED_LIMIT), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        record.main(["--task", "no_such_task"])
+    with pytest.raises(ValueError, match="episodes"):
+        record.record("foam_stop", 0, 0, tmp_path / "x", 4, False)
