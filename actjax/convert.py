@@ -381,6 +381,10 @@ def canonical_to_params(canon: Mapping[str, np.ndarray]) -> dict[tuple, np.ndarr
         value = np.asarray(value, np.float32)
         path = _path(name)
         module, leaf = path[:-1], path[-1]
+        if not isinstance(leaf, str):
+            raise ConversionError(f"tensor {name!r} matches no ACT module")
+        if leaf.startswith("in_proj") and value.shape[0] % 3:
+            raise ConversionError(f"{name} has shape {value.shape}; a fused q/k/v needs 3*D rows")
         if leaf == "in_proj_weight":  # fused (3D, D): rows are q, k, v
             for part, w in zip(
                 ("q_proj", "k_proj", "v_proj"), np.split(value, 3, axis=0), strict=True
@@ -397,7 +401,7 @@ def canonical_to_params(canon: Mapping[str, np.ndarray]) -> dict[tuple, np.ndarr
             if value.ndim != 4 or value.shape[2:] != (1, 1):
                 raise ConversionError(f"{name} has shape {value.shape}; expected (D, 512, 1, 1)")
             _linear(module, value[:, :, 0, 0], out)
-        elif str(module[-1]).startswith("norm"):  # LayerNorm: weight -> scale
+        elif module and str(module[-1]).startswith("norm"):  # LayerNorm: weight -> scale
             out[(*module, "scale" if leaf == "weight" else leaf)] = value
         elif leaf == "weight":
             if value.ndim != 2:
@@ -861,14 +865,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     lr.add_argument("path", type=Path, help="checkpoint folder (or its model.safetensors)")
     lr.add_argument("out", type=Path, help="new actjax run folder")
-    og = sub.add_parser("original", help="an original-ACT policy state_dict (policy_best.ckpt)")
+    og = sub.add_parser(
+        "original",
+        help="an original-ACT policy state_dict (policy_best.ckpt)",
+        epilog="Stats: " + ORIGINAL_STATS_HINT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     og.add_argument("ckpt", type=Path, help=".ckpt/.pth (needs torch) or .safetensors")
     og.add_argument("out", type=Path, help="new actjax run folder")
     og.add_argument(
         "--stats",
         type=Path,
         required=True,
-        help="dataset_stats as .json/.npz (convert the .pkl once, see --help-stats)",
+        help="dataset_stats as .json/.npz (the .pkl converts once, see below)",
     )
     og.add_argument(
         "--camera-names", type=_csv, required=True, help="comma-separated, training order"

@@ -32,6 +32,9 @@ class Args:
     policy: str = "debug"  # "debug" (actjax state-only policy) or "hold"
     read_samples: int = 500  # back-to-back sync reads for the idle read-time figure
     max_read_failures: int = 1_000_000  # consecutive failures before the loop gives up
+    # SCHED_FIFO priority for the loop thread and the emulator (needs CAP_SYS_NICE); the real
+    # servos answer on their own hardware, a real-time emulator keeps host load out of their replies
+    rt_priority: int | None = None
     json: Path | None = None
     plot: Path | None = None
 
@@ -72,7 +75,7 @@ def main(args: Args) -> dict:
 
     load_start = loadavg()
     policy, policy_desc = make_policy(args.policy)
-    with EmulatorProcess([follower_bus()], latency_ms=args.latency_ms) as emu:
+    with EmulatorProcess([follower_bus()], latency_ms=args.latency_ms, rt_priority=args.rt_priority) as emu:
         bus = DynamixelBus(emu.ports["follower"], VX300S_FOLLOWER).open()
         bus.configure()
         reads = []
@@ -88,7 +91,7 @@ def main(args: Args) -> dict:
         # a bench counts read failures instead of stopping on them (the loop's default stops
         # after 5 in a row, which a heavily shared host can produce)
         loop = ControlLoop(bus, policy, hz=args.hz, park=False, watchdog_20ms=25,
-                           max_read_failures=args.max_read_failures)
+                           max_read_failures=args.max_read_failures, rt_priority=args.rt_priority)
         if hasattr(policy, "warmup"):
             policy.warmup(loop.observation(bus.read_state()))
         box = {}
@@ -106,7 +109,7 @@ def main(args: Args) -> dict:
     result = {
         "machine": machine(), "load_start": load_start, "load_end": loadavg(),
         "policy": policy_desc, "seconds": args.seconds, "hz": args.hz, "latency_ms": args.latency_ms,
-        "loop_end": report.reason, "measured_s": float(np.ptp(loop.stats.starts)) if loop.stats.starts else 0.0,
+        "scheduling": loop.rt_status, "loop_end": report.reason, "measured_s": float(np.ptp(loop.stats.starts)) if loop.stats.starts else 0.0,
         **s,
         "idle_sync_read_ms_p50": float(np.percentile(reads, 50)), "idle_sync_read_ms_p99": float(np.percentile(reads, 99)),
         "idle_sync_read_failures": args.read_samples - len(reads),
@@ -125,7 +128,7 @@ def markdown(r: dict) -> str:
         "| duration | policy | achieved Hz | period err p50 / p99 / max (ms) | missed deadlines | "
         "sync read in loop p50 / p99 (ms) | idle sync read p50 / p99 (ms) | policy p50 / p99 (ms) | load (start → end) |\n"
         "|---|---|---|---|---|---|---|---|---|\n"
-        f"| {r['measured_s']:.0f} s ({r['loop_end']}) | {r['policy']} | {r['achieved_hz']:.3f} | {r['period_err_ms_p50']:.2f} / "
+        f"| {r['measured_s']:.0f} s ({r['loop_end']}) | {r['policy']}; {r['scheduling']} | {r['achieved_hz']:.3f} | {r['period_err_ms_p50']:.2f} / "
         f"{r['period_err_ms_p99']:.2f} / {r['period_err_ms_max']:.2f} | {r['missed_deadlines']} of {r['ticks']} | "
         f"{r['read_ms_p50']:.2f} / {r['read_ms_p99']:.2f} | {r['idle_sync_read_ms_p50']:.2f} / "
         f"{r['idle_sync_read_ms_p99']:.2f} | {r['policy_ms_p50']:.2f} / {r['policy_ms_p99']:.2f} | "

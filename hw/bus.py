@@ -111,7 +111,7 @@ class DynamixelBus:
         self._last_t: float | None = None
         # tick limits of each joint: software limits, inside the servo's position limits
         self.tick_lo, self.tick_hi = [], []
-        for j, joint in enumerate(arm.joints):
+        for joint in arm.joints:
             s = arm.servo(joint.master_id)
             lo_j = max(int(math.ceil(joint.lower / units.RAD_PER_TICK + units.ZERO_TICK - 1e-9)), s.min_tick)
             hi_j = min(int(math.floor(joint.upper / units.RAD_PER_TICK + units.ZERO_TICK + 1e-9)), s.max_tick)

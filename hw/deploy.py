@@ -22,7 +22,7 @@ import tyro
 
 from hw.arms import ARMS
 from hw.bus import BusError, DynamixelBus
-from hw.loop import ControlLoop, ControllerPolicy, ThreadedChunkPolicy
+from hw.loop import ControllerPolicy, ControlLoop, ThreadedChunkPolicy
 from hw.record import follow_slowly
 from hw.sources import check_sources, parse_source
 

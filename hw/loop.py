@@ -15,6 +15,7 @@ after torque-on, so they stop on their own if this process dies without any of t
 from __future__ import annotations
 
 import dataclasses
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -309,7 +310,7 @@ class ControlLoop:
     def __init__(self, follower: DynamixelBus, policy: TickPolicy | Callable[[dict], np.ndarray], *,
                  hz: float = 50.0, sources: tuple = (), on_tick: Callable[[TickRecord], None] | None = None,
                  max_read_failures: int = 5, watchdog_20ms: int = 10, park: bool = True,
-                 park_speed: float = 0.5, park_timeout_s: float = 8.0):
+                 park_speed: float = 0.5, park_timeout_s: float = 8.0, rt_priority: int | None = None):
         self.bus = follower
         self.policy = policy
         self.period = 1.0 / hz
@@ -321,6 +322,8 @@ class ControlLoop:
         self.park_speed = park_speed
         self.park_timeout_s = park_timeout_s
         self._armed = False  # torque is on and this loop owns the arm
+        self.rt_priority = rt_priority  # SCHED_FIFO priority of the loop thread (Linux), None = normal
+        self.rt_status = "not requested"
         self.safety = SafetyFilter(follower.arm)
         self.stats = LoopStats(self.period)
         self.stop_event = threading.Event()
@@ -350,6 +353,18 @@ class ControlLoop:
             raise LoopFault("hardware_error", f"servos {state.alert_ids} report a hardware error (Alert bit)")
         return state, 0
 
+    def _set_realtime(self) -> None:
+        """Real-time FIFO scheduling for the calling (loop) thread: on a shared or busy host it is
+        what keeps the period error small. Needs CAP_SYS_NICE (root, or `ulimit -r`)."""
+        if self.rt_priority is None or self.rt_status.startswith("SCHED_FIFO"):
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            self.rt_status = f"SCHED_FIFO {self.rt_priority}"
+        except (PermissionError, OSError, AttributeError) as e:
+            self.rt_status = f"normal scheduling (SCHED_FIFO refused: {e}; grant CAP_SYS_NICE or set " \
+                             "an rtprio limit in /etc/security/limits.conf)"
+
     def arm(self) -> None:
         """Torque on (goal = present first) and the Bus Watchdog, unless already armed."""
         if not self._armed:
@@ -363,6 +378,7 @@ class ControlLoop:
         after a normal end (between episodes); any fault, Ctrl-C or exception still parks or
         holds and torques off."""
         self.stop_event.clear()
+        self._set_realtime()
         reason, message = "completed", "duration reached"
         started = False
         try:

@@ -128,35 +128,65 @@ def labels_for(task, mode: int) -> dict:
     return {task.mode_key: int(mode), "mode": task.mode_names[int(mode)]}
 
 
+def _aligned(y, onset, before, after):
+    """Windows of y (N, T) from onset-before to onset+after (NaN outside the episode)."""
+    n, T = y.shape
+    out = np.full((n, before + after), np.nan)
+    for i in range(n):
+        idx = np.arange(onset[i] - before, onset[i] + after)
+        ok = (idx >= 0) & (idx < T)
+        out[i, ok] = y[i, idx[ok]]
+    return out
+
+
 def plot_cue(task, traj, modes, path: Path, joint: int = 1) -> Path:
-    """Effort and leader-follower discrepancy of `joint` (default shoulder) over time per mode."""
+    """Per hidden mode (mean and sd): `joint`'s effort and leader-follower discrepancy and the
+    object force, over the episode (left) and aligned on first contact, relative to the value at
+    contact (right: where the modes separate)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.arange(traj["follower_effort"].shape[1]) * task.config.ctrl_dt
-    eff = traj["follower_effort"][..., joint]
-    disc = (traj["leader_qpos"] - traj["follower_qpos"])[..., joint] * 1e3
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    from sim.robot import JOINT_NAMES
+
+    dt = task.config.ctrl_dt
+    t = np.arange(traj["follower_effort"].shape[1]) * dt
+    rows = {f"{JOINT_NAMES[joint]} effort [N·m]": traj["follower_effort"][..., joint],
+            f"leader − follower {JOINT_NAMES[joint]} [mrad]":
+                (traj["leader_qpos"] - traj["follower_qpos"])[..., joint] * 1e3,
+            "object force (sim truth) [N]": traj["force"]}
+    touched = (traj["force"] > 0.05).any(1)
+    onset = np.where(touched, np.argmax(traj["force"] > 0.05, axis=1), 0)
+    before, after = int(0.4 / dt), int(1.0 / dt)
+    ta = (np.arange(before + after) - before) * dt
+    fig, axes = plt.subplots(3, 2, figsize=(12, 9), sharex="col")
     for i, name in enumerate(task.mode_names):
         sel = modes == i
         if not sel.any():
             continue
-        for ax, y in zip(axes, (eff[sel], disc[sel], traj["force"][sel])):
-            mu, sd = y.mean(0), y.std(0)
-            line, = ax.plot(t, mu, label=f"{name} (n={sel.sum()})")
-            ax.fill_between(t, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
-    from sim.robot import JOINT_NAMES
-    axes[0].set_ylabel(f"{JOINT_NAMES[joint]} effort [N·m]")
-    axes[1].set_ylabel(f"leader − follower {JOINT_NAMES[joint]} [mrad]")
-    axes[2].set_ylabel("object force (sim truth) [N]")
-    axes[2].set_xlabel("time [s]")
-    axes[0].legend()
-    axes[0].set_title(f"{type(task).__name__}: the implicit cue per hidden mode (mean ± sd)")
+        for r, y in enumerate(rows.values()):
+            mu, sd = y[sel].mean(0), y[sel].std(0)
+            line, = axes[r, 0].plot(t, mu, label=f"{name} (n={sel.sum()})")
+            axes[r, 0].fill_between(t, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
+            sel_t = sel & touched
+            if sel_t.any():
+                ya = _aligned(y[sel_t], onset[sel_t], before, after)
+                ya = ya - ya[:, before:before + 1]
+                mu, sd = np.nanmean(ya, 0), np.nanstd(ya, 0)
+                axes[r, 1].plot(ta, mu, color=line.get_color(), label=f"{name} (n={sel_t.sum()})")
+                axes[r, 1].fill_between(ta, mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
+    for r, label in enumerate(rows):
+        axes[r, 0].set_ylabel(label)
+        axes[r, 1].axvline(0.0, color="k", lw=0.5)
+    axes[2, 0].set_xlabel("time [s]")
+    axes[2, 1].set_xlabel("time since first contact [s] (change since contact)")
+    axes[0, 0].legend()
+    axes[0, 1].legend()
+    fig.suptitle(f"{type(task).__name__}: the implicit cue per hidden mode (mean ± sd)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 

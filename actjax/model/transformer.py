@@ -17,7 +17,6 @@ from flax import nnx
 from actjax.model import init
 
 
-
 class Keys:
     """A deterministic stream of PRNG keys: the n-th call returns fold_in(key, n)."""
 

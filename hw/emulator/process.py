@@ -88,8 +88,8 @@ class EmulatorProcess:
     `emu.ports[name]` (pty paths for the SDK) and `emu.client` (the control channel)."""
 
     def __init__(self, buses: list[dict], baud: int = 1_000_000, latency_ms: float = 1.0,
-                 start_timeout_s: float = 30.0):
-        self.spec = {"buses": buses, "baud": baud, "latency_ms": latency_ms}
+                 start_timeout_s: float = 30.0, rt_priority: int | None = None):
+        self.spec = {"buses": buses, "baud": baud, "latency_ms": latency_ms, "rt_priority": rt_priority}
         self.start_timeout_s = start_timeout_s
         self.proc = None
         self.ports: dict[str, str] = {}

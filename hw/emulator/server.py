@@ -11,6 +11,7 @@ import json
 import os
 import select
 import signal
+import sys
 import threading
 import time
 import tty
@@ -187,6 +188,12 @@ class EmulatorServer:
 
 
 def run(spec: dict, control_path: str) -> None:
+    if spec.get("rt_priority"):
+        # real servos answer on their own hardware; a real-time emulator models that on a busy host
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(spec["rt_priority"])))
+        except (PermissionError, OSError) as e:
+            print(f"emulator: SCHED_FIFO refused ({e}); timing will include host load", file=sys.stderr)
     server = EmulatorServer(spec)
     server.serve_control(control_path)
     signal.signal(signal.SIGTERM, lambda *_: server.stopping.set())

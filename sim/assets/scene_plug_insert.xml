@@ -22,9 +22,9 @@
       <geom name="socket_face" type="box" pos="0 0 0.0005" size="0.016 0.022 0.0005" rgba="0.6 0.6 0.6 1"
             contype="0" conaffinity="0"/>
       <body name="plug" gravcomp="1">
-        <joint name="plug_z" type="slide" axis="0 0 1" range="-0.014 0" armature="0.5" damping="20"
+        <joint name="plug_z" type="slide" axis="0 0 1" range="-0.014 0" solreflimit="0.008 1" armature="0.5" damping="20"
                frictionloss="3"/>
-        <joint name="plug_tilt" type="hinge" axis="0 1 0" range="-0.6 0.6" frictionloss="0.12" damping="0.01"/>
+        <joint name="plug_tilt" type="hinge" axis="0 1 0" range="-0.6 0.6" solreflimit="0.008 1" frictionloss="0.12" damping="0.01"/>
         <inertial pos="0 0 0.02" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
         <geom name="plug_body" type="box" pos="0 0 0.02" size="0.012 0.018 0.02" rgba="0.15 0.15 0.15 1"
               contype="4" conaffinity="0" condim="3" friction="0.8 0.005 0.0001"/>

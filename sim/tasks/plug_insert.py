@@ -11,7 +11,7 @@ The socket, a force law on the plug's joints (`applied_force`, every physics sub
   and falls to zero over the next `detent_fall`; plus the slide's Coulomb friction (MJCF);
 * jamming: the bump is `jam_gain` times stronger when the lean exceeds `upright_tol` (a tilted
   plug's pins bind), so an uncorrected plug cannot be pressed in;
-* past the bump the pins align the plug (a centring torque on the hinge).
+* once the pins engage, they centre a plug within the tolerance (a torque on the hinge).
 The follower only produces `detent_force` if its leader is commanded well below the plug top:
 the force comes from the position servos' tracking error (the implicit leader-follower cue).
 
@@ -53,8 +53,9 @@ class PlugInsertConfig(base.TaskConfig):
     detent_rise: float = 0.003  # m of travel to the peak
     detent_fall: float = 0.003  # m of travel from the peak to free sliding
     jam_gain: float = 4.0  # extra bump multiple when the lean exceeds upright_tol
-    upright_tol: float = 0.052  # rad (3 deg)
-    align_stiffness: float = 2.0  # N*m/rad centring torque once past the bump
+    upright_tol: float = 0.087  # rad (5 deg)
+    align_stiffness: float = 5.0  # N*m/rad centring torque of the pins once they engage
+    engage_depth: float = 0.0005  # m of travel at which the pins engage
     insert_depth: float = 0.010  # m (seated is 0.014)
     attempt_release: float = 0.01  # m above the top that ends a press attempt
 
@@ -123,7 +124,9 @@ class PlugInsert(base.ContactTask):
     def applied_force(self, data, info):
         cfg = self.config
         d, t = self.depth(data), self.tilt(data)
-        align = -cfg.align_stiffness * t * jnp.clip(d / cfg.detent_rise, 0.0, 1.0)
+        # engaged pins centre a near-upright plug; a plug leaning past the tolerance binds instead
+        engaged = jnp.clip(d / cfg.engage_depth, 0.0, 1.0) * (jnp.abs(t) < cfg.upright_tol)
+        align = -cfg.align_stiffness * t * engaged
         return (jnp.zeros((self._nv,), jnp.float32)
                 .at[self._z_dof].set(self.detent(d, t))
                 .at[self._t_dof].set(align))
@@ -176,11 +179,11 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
     side_clearance: float = 0.005  # m between the pads and the leaning plug before the push
     # The operator judges "upright" by eye: usually within ~1 deg, but with probability `p_misjudge`
-    # stops at a visible 5-8 deg lean, presses, feels it jam, lifts and corrects (a second attempt).
+    # stops at a visible 7-10 deg lean, presses, feels it jam, lifts and corrects (a second attempt).
     p_misjudge: float = 0.2
     residual_good: tuple[float, float] = (0.005, 0.02)  # rad
-    residual_bad: tuple[float, float] = (0.09, 0.14)  # rad
-    press_depth: tuple[float, float] = (0.025, 0.035)  # leader below the noticed contact [m]
+    residual_bad: tuple[float, float] = (0.12, 0.17)  # rad
+    press_depth: tuple[float, float] = (0.035, 0.045)  # leader below the plug's top [m]
     press_patience_s: float = 0.4  # pressing this long at full depth without insertion = jammed
     seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
     ease_back_speed: float = 0.01  # m/s, the hand backs off once the plug looks upright

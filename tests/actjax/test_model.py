@@ -81,7 +81,7 @@ def test_feature_map_size_follows_pytorch_padding(tiny):
         cfg = dataclasses.replace(tiny(cameras=("top",)).model, image_size=hw)
         graphdef, state = abstract_model(cfg)
         x = jax.ShapeDtypeStruct((1, *hw, 3), jnp.float32)
-        out = jax.eval_shape(lambda s, x: nnx.merge(graphdef, s).backbone(x), state, x)
+        out = jax.eval_shape(lambda s, x, g=graphdef: nnx.merge(g, s).backbone(x), state, x)
         assert out.shape[1:3] == cfg.feature_map_size
     assert dataclasses.replace(cfg, image_size=(480, 640)).feature_map_size == (15, 20)
 

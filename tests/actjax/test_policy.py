@@ -27,6 +27,14 @@ def policy(tiny):
     return Policy(config, nnx.to_pure_dict(state), _stats(config.model))
 
 
+@pytest.fixture(scope="session")
+def state_policy(tiny):
+    """A tiny state-only +tau policy (cheap to compile: for controller tests)."""
+    config = tiny("act_tau", env_state_dim=2)
+    _, state = init_state(config.model, seed=4)
+    return Policy(config, nnx.to_pure_dict(state), _stats(config.model, seed=1))
+
+
 def _real_obs(model_config, batch, seed=0):
     obs = model_config.fake_obs(batch, seed)
     obs["qvel"] = np.zeros_like(obs["qpos"])  # extra keys (sim/hw obs) are ignored
@@ -51,16 +59,25 @@ def test_compiled_chunk_equals_unjitted_model(policy):
     np.testing.assert_allclose(chunk, want, rtol=2e-5, atol=2e-5)
 
 
-def test_batches_are_independent_and_unbatched_obs_work(policy):
+def test_batches_are_independent(policy):
     cfg = policy.config.model
-    obs = _real_obs(cfg, 3, seed=1)
+    obs = _real_obs(cfg, 2, seed=1)  # batch 2 and 1 are compiled already (fixture, test above)
     batched = policy.infer_chunk(obs)
-    one = policy.infer_chunk(jax.tree.map(lambda x: x[1:2], obs))
-    np.testing.assert_allclose(batched[1:2], one, rtol=1e-5, atol=1e-5)
-    single = policy.infer_chunk(jax.tree.map(lambda x: x[1], obs))
-    assert single.shape == (cfg.chunk, cfg.action_dim)
-    np.testing.assert_allclose(single, batched[1], rtol=1e-5, atol=1e-5)
+    for i in range(2):
+        one = policy.infer_chunk(jax.tree.map(lambda x, i=i: x[i : i + 1], obs))
+        np.testing.assert_allclose(batched[i : i + 1], one, rtol=1e-5, atol=1e-5)
     assert not np.allclose(batched[0], batched[1])
+
+
+def test_unbatched_and_multi_dim_batches(state_policy):
+    cfg = state_policy.config.model
+    obs = _real_obs(cfg, 6, seed=1)
+    flat = state_policy.infer_chunk(obs)
+    single = state_policy.infer_chunk(jax.tree.map(lambda x: x[1], obs))
+    assert single.shape == (cfg.chunk, cfg.action_dim)
+    np.testing.assert_allclose(single, flat[1], rtol=1e-5, atol=1e-5)
+    grid = state_policy.infer_chunk(jax.tree.map(lambda x: x.reshape(2, 3, *x.shape[1:]), obs))
+    np.testing.assert_allclose(grid.reshape(flat.shape), flat, rtol=1e-5, atol=1e-5)
 
 
 def test_policy_rejects_params_of_another_config(policy, tiny):
@@ -76,7 +93,7 @@ def test_policy_rejects_params_of_another_config(policy, tiny):
 
 def _table_controller(chunks, **kwargs):
     """A Controller whose 'model' replays chunks[t] (B, k, A) at step t = obs['t']."""
-    _, _, b, k, a = (None, *chunks.shape)
+    k, a = chunks.shape[-2:]
     return Controller(chunk_fn=lambda params, obs: params[obs["t"]], chunk=k, action_dim=a, **kwargs)
 
 
@@ -118,15 +135,17 @@ def test_chunk_execution_replays_each_chunk_for_n_steps(n_action_steps):
         _table_controller(chunks, temporal_ensemble=False, n_action_steps=7)
 
 
-def test_controllers_run_the_real_policy_in_scan_and_vmap(policy):
+def test_controllers_run_the_real_policy_in_scan_and_vmap(state_policy):
+    policy = state_policy
     cfg = policy.config.model
     obs = _real_obs(cfg, 2, seed=2)
     chunk = policy.infer_chunk(obs)
+    assert not np.allclose(chunk[:, 0], chunk[:, 1])  # so the checks below can tell steps apart
     steps = 3
     for te in (True, False):
         ctrl = policy.controller(temporal_ensemble=te, n_action_steps=2)
 
-        def body(carry, _):
+        def body(carry, _, ctrl=ctrl):
             return ctrl.step(policy.params, carry, obs)
 
         @jax.jit

@@ -112,50 +112,64 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
                                   [want[s] for s in range(1, steps + 1)])
 
 
+def three_steps(dataset: str, devices) -> dict:
+    """Losses, grad norms and params after 3 debug train steps on a data-parallel mesh of `devices`."""
+    import jax
+
+    from actjax import sharding
+    from actjax.dataset import Sampler, dataset_stats, stats_for_config
+    from actjax.train import build_model, compiled_steps, step_config
+    from actjax.train_state import init_train_state
+
+    cfg = _config(Path(dataset))
+    store = EpisodeStore.open(dataset)
+    sampler = Sampler(store, cfg)
+    mesh = sharding.make_mesh(devices)
+    rep = sharding.replicated(mesh)
+    state = init_train_state(cfg, build_model(cfg), stats_for_config(dataset_stats(store), cfg))
+    state = jax.device_put(state, rep)
+    step_fn, _ = compiled_steps(step_config(cfg), mesh)
+    key = jax.random.PRNGKey(0)
+    losses, norms = [], []
+    for s in range(3):
+        batch = sharding.to_global(sampler.batch(s, BATCH), mesh, BATCH)
+        assert len(batch["action"].sharding.device_set) == len(devices)
+        state, m = step_fn(key, state, batch)
+        losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
+    params = np.concatenate([np.asarray(x).ravel() for x in jax.tree.leaves(state.params)])
+    return {"losses": np.array(losses), "grad_norms": np.array(norms), "params": params}
+
+
 TWO_DEVICE_SCRIPT = """
-import dataclasses, sys, jax, numpy as np
-from actjax import sharding
-from actjax.config import get_config
-from actjax.dataset import EpisodeStore, Sampler, dataset_stats, stats_for_config
-from actjax.train import build_model, compiled_steps, step_config
-from actjax.train_state import init_train_state
-assert jax.device_count() == int(sys.argv[2]), jax.devices()
-cfg = get_config("debug")
-cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch_size=8))
-store = EpisodeStore.open(sys.argv[1])
-sampler = Sampler(store, cfg)
-mesh = sharding.make_mesh()
-rep = sharding.replicated(mesh)
-state = jax.device_put(init_train_state(cfg, build_model(cfg), stats_for_config(dataset_stats(store), cfg)), rep)
-step_fn, _ = compiled_steps(step_config(cfg), mesh)
-key = jax.random.PRNGKey(0)
-losses = []
-for s in range(3):
-    batch = sharding.to_global(sampler.batch(s, 8), mesh, 8)
-    if s == 0:
-        assert len(batch["action"].sharding.device_set) == jax.device_count()
-    state, m = step_fn(key, state, batch)
-    losses.append(float(m["loss"]))
-leaves = [np.asarray(x) for x in jax.tree.leaves(state.params)]
-np.savez(sys.argv[3], losses=np.array(losses), *leaves)
+import sys, jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_train import three_steps
+assert jax.device_count() == 2, jax.devices()
+np.savez(sys.argv[3], **three_steps(sys.argv[2], jax.devices()))
 """
 
 
 @pytest.mark.slow
 def test_two_cpu_devices_match_one(dataset, tmp_path, jax_cache):
+    import jax
+
     script = tmp_path / "dp.py"
     script.write_text(TWO_DEVICE_SCRIPT)
-    out = {}
-    for n in (1, 2):
-        env = _env(jax_cache, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        res = subprocess.run([sys.executable, str(script), str(dataset), str(n), str(tmp_path / f"{n}.npz")],
-                             env=env, capture_output=True, text=True, timeout=300)
-        assert res.returncode == 0, res.stderr[-3000:]
-        out[n] = np.load(tmp_path / f"{n}.npz")
-    np.testing.assert_allclose(out[2]["losses"], out[1]["losses"], rtol=2e-5)
-    assert out[1]["losses"][2] != out[1]["losses"][0]  # it did train
-    for k in out[1].files:
-        np.testing.assert_allclose(out[2][k], out[1][k], rtol=1e-4, atol=1e-6)
+    env = _env(jax_cache, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    res = subprocess.run([sys.executable, str(script), str(Path(__file__).parent), str(dataset),
+                          str(tmp_path / "two.npz")], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    two = np.load(tmp_path / "two.npz")
+    one = three_steps(str(dataset), jax.devices()[:1])
+    np.testing.assert_allclose(two["losses"], one["losses"], rtol=2e-5)
+    np.testing.assert_allclose(two["grad_norms"], one["grad_norms"], rtol=1e-4)
+    assert one["losses"][2] < one["losses"][0]  # it trained
+    # Params agree to float32 reduction-order noise; Adam turns the sign of a near-zero gradient
+    # into a full lr-sized step, so a few elements may differ by up to 2·lr per step.
+    diff = np.abs(two["params"] - one["params"])
+    assert np.mean(diff > 1e-5) < 0.01, np.mean(diff > 1e-5)
+    assert diff.max() <= 2 * 3 * get_config("debug").train.lr + 1e-6
 
 
 # ---------------------------------------------------------------------------------- bad input

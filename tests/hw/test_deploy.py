@@ -9,7 +9,7 @@ from actjax.normalize import NormStats
 from actjax.policy import Policy
 from hw.arms import VX300S_FOLLOWER
 from hw.deploy import DeployArgs, deploy
-from hw.loop import ControlLoop, ControllerPolicy, ThreadedChunkPolicy
+from hw.loop import ControllerPolicy, ControlLoop, ThreadedChunkPolicy
 from hw.sources import SourceMismatch, check_sources
 
 MID_POSE = np.array([0.0, -0.5, 0.6, 0.0, 0.4, 0.0, 1.0])

@@ -6,8 +6,8 @@ import pytest
 
 from hw import control_table as ct
 from hw import protocol as p
-from hw.emulator.server import EmulatorServer
 from hw.emulator.process import follower_bus
+from hw.emulator.server import EmulatorServer
 
 
 @pytest.fixture

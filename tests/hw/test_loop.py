@@ -150,7 +150,9 @@ def test_loop_never_commands_outside_limits_or_step(emu, bus):
     (dict(dxl_id=4, kind="overload"), "hardware_error"),
 ])
 def test_faults_stop_the_loop_and_torque_off(emu, bus, fault, expect):
-    def policy(obs, n=[0]):
+    n = [0]
+
+    def policy(obs):
         n[0] += 1
         if n[0] == 10:
             emu.client.fault("follower", **fault)
@@ -174,7 +176,9 @@ def test_faults_stop_the_loop_and_torque_off(emu, bus, fault, expect):
 
 
 def test_late_reply_is_survived(emu, bus):
-    def policy(obs, n=[0]):
+    n = [0]
+
+    def policy(obs):
         n[0] += 1
         if n[0] == 10:
             emu.client.fault("follower", 1, "late", delay_ms=60, count=1)
@@ -187,7 +191,9 @@ def test_late_reply_is_survived(emu, bus):
 
 
 def test_exception_in_policy_parks_and_torques_off(emu, bus):
-    def policy(obs, n=[0]):
+    n = [0]
+
+    def policy(obs):
         n[0] += 1
         if n[0] == 5:
             raise RuntimeError("model blew up")

@@ -31,8 +31,14 @@ def test_sdk_drives_the_mujoco_arm():
             bus.write_goal(target, s.ticks)
             time.sleep(0.02)
         assert np.allclose(s.qpos[:2], target[:2], atol=0.05)  # it moved in MuJoCo
-        # holding the arm against gravity: the shoulder carries sim's motor torque
-        assert abs(s.effort[1]) > 1.0
+        # holding the arm against gravity: the shoulder carries sim's motor torque, and the bus
+        # reports it (k_t x current of master + shadow) as the simulation applies it
+        time.sleep(0.3)
+        s = bus.read_state()
+        tau = np.array(emu.client.joints("follower")["current"]) * np.array(
+            [s.model.torque_constant for s in (VX300S_SIM.servo(j.master_id) for j in VX300S_SIM.joints)])
+        assert abs(s.effort[1]) > 0.3
+        assert s.effort[1] == pytest.approx(tau[1], abs=0.3)
         pose = EmulatorObjectPose(emu.control_path)
         assert pose.spec() == {"env_state": (3,)} and np.all(np.isfinite(pose.read()["env_state"]))
         info = emu.client.call("backend", bus="follower")
