@@ -193,6 +193,12 @@ class Policy:
     def infer_chunk(self, obs: dict) -> np.ndarray:
         """Action chunk(s) (..., k, A) in real units for observation(s) with any leading batch shape."""
         self.config.model.check_obs(obs)
+        for key in ("qpos", "effort", "env_state"):
+            if key in obs and not np.isfinite(np.asarray(obs[key])).all():
+                raise ValueError(
+                    f"observation[{key!r}] contains NaN/inf ({np.asarray(obs[key]).tolist()}); a sensor "
+                    "read failed: re-read it or hold the last good value before querying the policy"
+                )
         start = time.perf_counter()
         chunk = np.asarray(self._infer(self.params, select_obs(self.config.model, obs)))
         self.infer_ms = (time.perf_counter() - start) * 1e3
@@ -268,6 +274,7 @@ def bench(args: BenchArgs) -> list[dict]:
     from actjax.config import get_config
 
     console = Console()
+    load_before = _loadavg()
     if args.run_dir:
         policies = [("run", lambda: Policy.load(args.run_dir, warmup_batch=args.batch))]
     else:
@@ -305,8 +312,30 @@ def bench(args: BenchArgs) -> list[dict]:
             f"{r['p90_ms']:.1f}", f"{r['min_ms']:.1f}",
         )
     console.print(table)
-    console.print(f"runs per setting: {args.runs}; jax {jax.__version__}; devices {jax.devices()}")
+    console.print(f"runs per setting: {args.runs}; jax {jax.__version__}; devices {jax.devices()}; {_machine()}")
+    console.print(f"load average (1/5/15 min) before: {load_before}, after: {_loadavg()}")
     return rows
+
+
+def _loadavg() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "n/a"
+
+
+def _machine() -> str:
+    import os
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{name}, {os.cpu_count()} CPUs"
 
 
 def main(argv: list[str] | None = None) -> None:

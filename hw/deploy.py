@@ -32,19 +32,17 @@ class DeployArgs:
     checkpoint: Path  # training run folder (runs/<config>-<timestamp>)
     port: str  # follower serial port
     step: int | None = None  # checkpoint step; default: best validation, else latest
-    seconds: float = 20.0
-    hz: float = 50.0
-    # 7 joint positions (rad) to start from; default: the dataset's mean follower qpos (NormStats)
-    start_pose: tuple[float, ...] | None = None
+    seconds: float = 20.0  # how long the policy runs
+    hz: float = 50.0  # control rate
+    start_pose: tuple[float, ...] | None = None  # 7 joints (rad); default: the data's mean qpos
     approach_speed: float = 0.3  # rad/s towards the start pose
-    # observation sources besides the servos, e.g. emulator:<control socket>[:<bus>]
-    env_state: str | None = None
-    # run inference on its own thread (chunk execution) when the model is slower than a tick
-    threaded_inference: bool = False
-    arm: str = "vx300s_follower"
-    baud: int = 1_000_000
-    sysfs_root: str = "/sys"
-    watchdog_20ms: int = 10
+    env_state: str | None = None  # extra observation source, e.g. emulator:<control socket>[:<bus>]
+    threaded_inference: bool = False  # inference on its own thread (chunk execution), for slow models
+    arm: str = "vx300s_follower"  # arm config (hw.arms.ARMS); vx300s_sim for the MuJoCo emulator
+    baud: int = 1_000_000  # bus baud rate
+    sysfs_root: str = "/sys"  # where the USB latency timer is read (tests point it elsewhere)
+    watchdog_20ms: int = 10  # servo Bus Watchdog, units of 20 ms (the servos stop if we go quiet)
+    rt_priority: int | None = None  # SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE)
     out_json: Path | None = None  # write the loop report here
 
 
@@ -73,7 +71,8 @@ def deploy(args: DeployArgs) -> dict:
     bus = DynamixelBus(args.port, arm, args.baud, sysfs_root=args.sysfs_root)
     with bus:
         bus.configure()
-        loop = ControlLoop(bus, None, hz=args.hz, sources=sources, watchdog_20ms=args.watchdog_20ms)
+        loop = ControlLoop(bus, None, hz=args.hz, sources=sources, watchdog_20ms=args.watchdog_20ms,
+                           rt_priority=args.rt_priority)
         obs = loop.observation(bus.read_state())
         t = time.perf_counter()
         if args.threaded_inference:

@@ -95,10 +95,11 @@ class ControllerPolicy:
 class ThreadedChunkPolicy:
     """Chunk execution with inference on its own thread, for a model slower than a tick.
 
-    The loop never waits on the model: it executes the newest chunk at the offset of the tick it
-    was computed for (chunk[k - k_obs]); a new inference on the current observation is started as
-    soon as the previous one finished and `refresh_every` ticks of the chunk have been used.
-    Past the chunk's end it holds the last action.
+    The loop never waits on the model: it executes the newest chunk at the offset of the tick whose
+    observation it was computed from (chunk[k - k_obs]: an inference that takes two ticks starts
+    its chunk at index 2); a new inference on the current observation is started as soon as the
+    previous one finished and `refresh_every` ticks of the chunk have been used. Past the chunk's
+    end it holds the last action.
     """
 
     def __init__(self, infer_chunk: Callable[[dict], np.ndarray], refresh_every: int = 1):
@@ -142,7 +143,7 @@ class ThreadedChunkPolicy:
                 self.chunk, self.k_chunk = chunk, self.k
         with self._lock:
             if not self._busy and self.k - self.k_chunk >= self.refresh_every - 1:
-                self._pending = (obs, self.k + 1)  # its chunk starts at the next tick
+                self._pending = (obs, self.k)  # chunk[i] is the action for tick k + i
                 self._busy = True
                 self._request.set()
             i = min(self.k - self.k_chunk, len(self.chunk) - 1)

@@ -74,6 +74,12 @@ class EpisodeRecorder:
         )
 
 
+def rate_labels(hz: float, min_hz: float) -> dict:
+    """Episode labels for the achieved rate; `rate_ok: 0` flags an episode to re-record (ALOHA
+    re-records below 42 Hz; a slower loop stretches the demonstration in time)."""
+    return {"achieved_hz": round(float(hz), 3), "rate_ok": int(hz >= min_hz)}
+
+
 def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: float = 0.05,
                   timeout_s: float = 10.0, hz: float = 50.0) -> bool:
     """Bring the follower to a (possibly moving) target at `speed` rad/s before recording, so the
@@ -100,21 +106,22 @@ def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: fl
 
 @dataclasses.dataclass
 class RecordArgs:
-    follower_port: str
-    leader_port: str
+    follower_port: str  # follower (ViperX-300s) serial port
+    leader_port: str  # leader (WidowX-250s) serial port
     out: Path  # dataset folder (created if missing, appended to if it exists)
-    task: str = ""
-    episodes: int = 1
+    task: str = ""  # task name stored in the dataset meta
+    episodes: int = 1  # episodes to record
     seconds: float = 10.0  # per episode
-    hz: float = 50.0
-    min_hz: float = 45.0  # episodes below this are flagged for re-recording
-    baud: int = 1_000_000
-    follower_arm: str = "vx300s_follower"
-    leader_arm: str = "wx250s_leader"
+    hz: float = 50.0  # control and recording rate
+    min_hz: float = 45.0  # episodes below this rate are flagged for re-recording
+    baud: int = 1_000_000  # bus baud rate
+    follower_arm: str = "vx300s_follower"  # arm config of the follower (hw.arms.ARMS)
+    leader_arm: str = "wx250s_leader"  # arm config of the leader
     pause_s: float = 2.0  # between episodes (the follower holds)
     approach_speed: float = 0.5  # rad/s, follower to the leader's pose before each episode
     sysfs_root: str = "/sys"  # where the USB latency timer is read (tests point it elsewhere)
     watchdog_20ms: int = 10  # servo Bus Watchdog, units of 20 ms
+    rt_priority: int | None = None  # SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE)
 
 
 def _open_store(args: RecordArgs):
@@ -135,7 +142,8 @@ def record(args: RecordArgs) -> list[dict]:
         leader.configure()  # torque off: the operator moves it
         follower.configure()
         teleop = TeleopPolicy(leader, follower.arm)
-        loop = ControlLoop(follower, teleop, hz=args.hz, watchdog_20ms=args.watchdog_20ms)
+        loop = ControlLoop(follower, teleop, hz=args.hz, watchdog_20ms=args.watchdog_20ms,
+                           rt_priority=args.rt_priority)
         report: LoopReport | None = None
         for n in range(args.episodes):
             recorder = EpisodeRecorder()
@@ -148,7 +156,7 @@ def record(args: RecordArgs) -> list[dict]:
             last = n == args.episodes - 1
             report = loop.run_threaded(duration_s=args.seconds, keep_torque=not last)
             hz = recorder.achieved_hz()
-            labels = {"achieved_hz": round(hz, 3), "rate_ok": int(hz >= args.min_hz)}
+            labels = rate_labels(hz, args.min_hz)
             if report.reason == "interrupted":
                 labels["interrupted"] = 1
             saved = None

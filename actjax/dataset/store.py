@@ -214,9 +214,9 @@ class EpisodeStore:
             if self.meta.image_codec == "zstd":
                 _write_array(cam_dir / "frames", frames, inner_chunk=(1, *frames.shape[1:]))
             else:
-                q = self.meta.jpeg_quality
+                quality = [self.meta.jpeg_quality] * len(frames)
                 with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as pool:
-                    encoded = list(pool.map(lambda f: encode_jpeg(f, q), frames))
+                    encoded = list(pool.map(encode_jpeg, frames, quality))
                 offsets = np.zeros(len(encoded) + 1, np.int64)
                 offsets[1:] = np.cumsum([len(b) for b in encoded])
                 blob = np.frombuffer(b"".join(encoded), np.uint8)

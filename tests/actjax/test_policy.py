@@ -87,8 +87,12 @@ def test_policy_rejects_params_of_another_config(policy, tiny):
         Policy(policy.config, nnx.to_pure_dict(abstract), policy.norm_stats)
     with pytest.raises(KeyError, match="effort"):
         Policy(policy.config, {}, identity_stats(plain.model))
+    obs = _real_obs(policy.config.model, 1)
     with pytest.raises(KeyError, match="effort"):
-        policy.infer_chunk({k: v for k, v in _real_obs(policy.config.model, 1).items() if k != "effort"})
+        policy.infer_chunk({k: v for k, v in obs.items() if k != "effort"})
+    obs["effort"][0, 3] = np.nan
+    with pytest.raises(ValueError, match="effort.*NaN"):
+        policy.infer_chunk(obs)
 
 
 def _table_controller(chunks, **kwargs):
@@ -183,3 +187,19 @@ def test_bench_cli_prints_latency_table(capsys):
     assert "median (ms)" in out and "p90 (ms)" in out and "debug" in out
     with pytest.raises(SystemExit, match="--bench"):
         main(["--config", "debug"])
+
+
+def test_load_from_a_run_folder_gives_the_same_chunks(state_policy, tmp_path):
+    from actjax import checkpoint
+
+    manager = checkpoint.make_manager(tmp_path)
+    pure = jax.tree.map(np.asarray, nnx.to_pure_dict(state_policy.params))
+    checkpoint.save(
+        manager, 7, params=pure, train_state={"step": np.int32(7)},
+        assets=checkpoint.make_assets(state_policy.config, state_policy.norm_stats),
+    )
+    manager.close()
+    loaded = Policy.load(tmp_path)
+    assert loaded.config == state_policy.config and loaded.norm_stats == state_policy.norm_stats
+    obs = _real_obs(state_policy.config.model, 1, seed=5)
+    np.testing.assert_allclose(loaded.infer_chunk(obs), state_policy.infer_chunk(obs), rtol=1e-6, atol=1e-6)

@@ -6,7 +6,7 @@ import pytest
 from hw import loop as loop_mod
 from hw.arms import VX300S_FOLLOWER
 from hw.bus import ArmState
-from hw.loop import ControlLoop, HoldPolicy, SafetyFilter
+from hw.loop import ControlLoop, HoldPolicy, SafetyFilter, ThreadedChunkPolicy
 
 # -- pacing against a fake clock -----------------------------------------------------------------
 
@@ -73,6 +73,26 @@ def test_deadline_pacing_counts_missed_and_keeps_absolute_schedule(monkeypatch):
     late = np.abs(offsets - np.round(offsets)) > 1e-6
     assert late.sum() == 1 and np.flatnonzero(late)[0] == 7
     assert report.stats["ticks"] == 50
+
+
+def test_threaded_chunk_policy_executes_each_chunk_at_its_observation_tick():
+    """Chunk entry i of an inference on the observation of tick k is the action for tick k + i,
+    however long the inference takes: here every chunk entry names its tick."""
+    import time
+
+    def slow_infer(obs):
+        time.sleep(0.03)  # 1.5 ticks of latency
+        k = float(obs["qpos"][0, 0])
+        return (k + np.arange(20.0))[None, :, None].repeat(7, axis=2)
+
+    pol = ThreadedChunkPolicy(slow_infer, refresh_every=3)
+    actions = []
+    for k in range(40):
+        actions.append(pol({"qpos": np.full(7, k, np.float32)})[0])
+        time.sleep(0.02)
+    pol.close()
+    assert actions == list(range(40))
+    assert len(pol.latencies_ms) >= 5  # the worker kept refreshing while the loop ran on
 
 
 # -- safety filter -------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ def test_sdk_drives_the_mujoco_arm():
         time.sleep(0.3)
         s = bus.read_state()
         tau = np.array(emu.client.joints("follower")["current"]) * np.array(
-            [s.model.torque_constant for s in (VX300S_SIM.servo(j.master_id) for j in VX300S_SIM.joints)])
+            [VX300S_SIM.servo(j.master_id).model.torque_constant for j in VX300S_SIM.joints])
         assert abs(s.effort[1]) > 0.3
         assert s.effort[1] == pytest.approx(tau[1], abs=0.3)
         pose = EmulatorObjectPose(emu.control_path)

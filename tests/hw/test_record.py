@@ -13,7 +13,20 @@ import pytest
 
 from actjax.dataset import EpisodeStore
 from hw.arms import VX300S_FOLLOWER
-from hw.record import RecordArgs, record
+from hw.record import EpisodeRecorder, RecordArgs, rate_labels, record
+
+
+def test_rate_flag_below_min_hz():
+    class Tick:
+        def __init__(self, t):
+            self.t = t
+
+    rec = EpisodeRecorder()
+    for k in range(101):
+        rec(Tick(k * 0.025))  # 40 Hz
+    assert rec.achieved_hz() == pytest.approx(40.0)
+    assert rate_labels(rec.achieved_hz(), 45.0) == {"achieved_hz": 40.0, "rate_ok": 0}
+    assert rate_labels(49.97, 45.0)["rate_ok"] == 1
 
 
 def test_teleop_recording_produces_a_valid_dataset(teleop_emu, tmp_path):

@@ -1,0 +1,79 @@
+"""board_wipe: jitted reset/step, shapes, finite scripted episodes, randomised board pose and hidden
+height, scripted-demo success, and the implicit leader-follower cue (leader replay wipes, follower
+replay hovers)."""
+
+import numpy as np
+import pytest
+import task_checks as checks
+
+from sim.tasks.board_wipe import ERASER_BELOW_TCP, WIPE
+
+NAME = "board_wipe"
+pytestmark = pytest.mark.slow  # compiles the task's rollout program once per session
+
+
+def test_reset_and_step_are_jitted_with_architecture_shapes(demos):
+    task = demos(NAME)["task"]
+    checks.check_reset_step_shapes(task)
+    checks.check_rollout_finite(demos(NAME))  # the rollout scans the jitted step
+
+
+def test_board_pose_is_randomised_and_height_hidden(resets):
+    task, states = resets(NAME)
+    cfg = task.config
+    pose = checks.check_pose_randomised(task, states)
+    modes = np.asarray(states.info["height_mode"])
+    checks.check_mode_proportions(modes, [1 / len(cfg.height_offsets)] * len(cfg.height_offsets))
+    # the board really is where env_state says, at its hidden height
+    bid = task.mj_model.body("board_base").id
+    placed = np.asarray(states.info["model_fields"]["body_pos"][:, bid])
+    np.testing.assert_allclose(placed[:, :2], pose[:, :2], atol=1e-6)
+    offset = placed[:, 2] - cfg.board_height
+    np.testing.assert_allclose(offset, np.asarray(cfg.height_offsets)[modes], atol=cfg.height_jitter + 1e-6)
+    # env_state is the planar pose only: nothing about the height
+    assert task.env_state_dim == 3
+    for i in range(len(cfg.height_offsets)):
+        assert abs(pose[modes == i, 0].mean() - cfg.center[0]) < 0.01
+
+
+def test_scripted_operator_wipes_with_force(demos):
+    d = demos(NAME)
+    checks.check_demo_success(d)
+    m, cfg = d["metrics"], d["task"].config
+    ok = m["success"]
+    assert (m["coverage"][ok] >= cfg.coverage_required).all()
+    assert (m["max_force"][ok] > cfg.force_threshold).all()
+    # the operator only ever commands; the force came from the leader going below the surface:
+    # during the wipe the leader's TCP is well below where the follower's eraser stops
+    tr = d["traj"]
+    kin = d["task"].kinematics
+    wiping = tr["phase"] == WIPE
+    lead_z = np.asarray(kin.fk(tr["leader_qpos"])[0])[..., 2]
+    foll_z = np.asarray(kin.fk(tr["follower_qpos"])[0])[..., 2]
+    assert (foll_z - lead_z)[wiping].mean() > 0.01
+    assert (foll_z[wiping] - ERASER_BELOW_TCP).min() > cfg.board_height + min(cfg.height_offsets) - 0.02
+
+
+def test_leader_replay_wipes_like_the_demo(demos):
+    d = demos(NAME)
+    traj, metrics, modes = d["rollout"].run(d["keys"], leader=d["traj"]["leader_qpos"], noise_seed=1)
+    np.testing.assert_array_equal(modes, d["modes"])
+    k_demo, k_rep = int(d["metrics"]["success"].sum()), int(metrics["success"].sum())
+    assert abs(k_rep - k_demo) <= 1, (k_demo, k_rep)
+    np.testing.assert_allclose(metrics["coverage"], d["metrics"]["coverage"], atol=0.1)
+
+
+def test_follower_replay_loses_the_normal_force(demos):
+    """Commanding the recorded follower joints puts the eraser *on* the board instead of below
+    it: only the arm's weight presses, the force stays under the threshold, the wipe fails
+    (the ACT-o failure mode: "hovering")."""
+    d = demos(NAME)
+    cfg = d["task"].config
+    traj, metrics, _ = d["rollout"].run(d["keys"], leader=d["traj"]["follower_qpos"])
+    wiping = d["traj"]["phase"] == WIPE
+    f_demo = d["traj"]["force"][wiping].mean()
+    f_rep = traj["force"][wiping].mean()
+    assert f_rep < 0.6 * f_demo, (f_demo, f_rep)
+    assert f_rep < cfg.force_threshold
+    assert metrics["coverage"].mean() < 0.5 * d["metrics"]["coverage"].mean()
+    assert metrics["success"].mean() <= 0.1, metrics["success"]
