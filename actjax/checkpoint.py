@@ -80,6 +80,18 @@ def make_assets(config: Config, norm_stats: NormStats, dataset_meta: str | None 
     return out
 
 
+def delete_after(run_dir: str | Path, step: int, keep: int = 3) -> list[int]:
+    """Delete checkpoints newer than `step` (unreadable ones a resume fell back past)."""
+    manager = make_manager(run_dir, keep)
+    try:
+        newer = [s for s in manager.all_steps() if s > step]
+        for s in newer:
+            manager.delete(s)
+        return newer
+    finally:
+        manager.close()
+
+
 def save(manager: ocp.CheckpointManager, step: int, *, params: dict, train_state: dict,
          assets: dict, val_loss: float | None = None) -> None:
     """Write step `step` (all processes must call it; orbax coordinates multi-host writes)."""
@@ -159,12 +171,12 @@ def check_compatible(saved: Config, wanted: Config, where: str) -> None:
 
 def restore(run_dir: str | Path, make_targets: Callable[[Config], tuple[dict, dict]], *,
             step: int | None = None, config: Config | None = None, items=("params", "train_state"),
-            keep: int = 3) -> tuple[int, Config, NormStats, dict]:
+            keep: int = 3, prefer_best: bool = True) -> tuple[int, Config, NormStats, dict]:
     """Restore a step with fallback to older steps when the newest is damaged.
 
     `make_targets(saved_config)` returns (abstract params, abstract train_state) pytrees of
     ShapeDtypeStructs (with shardings) to restore into. `step=None` tries the best-validation
-    step (if recorded), then the others newest first. `config` given: refuse a checkpoint of
+    step (if recorded and `prefer_best`), then the others newest first (resuming wants newest). `config` given: refuse a checkpoint of
     another variant or model shape. Returns (step, saved config, norm stats, restored items).
     """
     run_dir = Path(run_dir)
@@ -180,7 +192,7 @@ def restore(run_dir: str | Path, make_targets: Callable[[Config], tuple[dict, di
                                       f"{sorted(available)}")
             candidates = [int(step)]
         else:
-            best = read_best(run_dir)
+            best = read_best(run_dir) if prefer_best else None
             first = [best["step"]] if best and best["step"] in available else []
             candidates = first + [s for s in available if s not in first]
         errors = []

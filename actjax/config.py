@@ -302,8 +302,13 @@ class DataConfig:
     prefetch: int = 2
     # Seed of the episode split and the sampler.
     seed: int = 0
+    # Control rate the policy runs at; training refuses a dataset recorded at another rate
+    # (a chunk of k steps would span a different time).
+    fps: float = 50.0
 
     def __post_init__(self):
+        if self.fps <= 0:
+            raise ValueError(f"data.fps must be > 0 (got {self.fps})")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction must be in [0, 1) (got {self.val_fraction})")
         if self.num_workers < 0 or self.prefetch < 0:

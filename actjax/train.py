@@ -38,7 +38,7 @@ from actjax.dataset import (
 from actjax.metrics_log import MetricsLog
 
 # The config `python -m actjax.train` trains when --config is not given.
-DEFAULT_CONFIG = "debug"
+DEFAULT_CONFIG = "foam_stop_act_o_tau"  # trains on the shipped data/examples/foam_stop
 # Validation batches (of train.batch_size) averaged at every evaluation; fixed draws each time.
 VAL_BATCHES = 4
 
@@ -153,18 +153,23 @@ def train(config: Config, opts: RunOptions = RunOptions()) -> Path:
     from actjax.train_state import init_train_state, model_pure_dict
 
     run_dir = Path(opts.run_dir) if opts.run_dir is not None else default_run_dir(config)
-    prepare_run_dir(run_dir, opts)
     is_main = jax.process_index() == 0
     tc = config.train
 
     # Data: dataset checks come before any compile, so a bad dataset fails in seconds.
     if config.data.path is None:
         raise DatasetError(f"config {config.name!r} has no dataset; pass --data.path DATASET_DIR")
+    if not Path(config.data.path).exists():
+        raise DatasetError(
+            f"dataset folder {config.data.path} of config {config.name!r} does not exist; pass "
+            "--data.path DATASET_DIR (make one with `python -m actjax.dataset import-aloha SRC DST` "
+            "or the sim/hw recorders)")
     store = EpisodeStore.open(config.data.path)
     train_eps, val_eps = split_episodes(len(store), config.data.val_fraction, config.data.seed)
     train_sampler = Sampler(store, config, train_eps, num_workers=config.data.num_workers)
     val_sampler = Sampler(store, config, val_eps) if len(val_eps) else None
     norm_stats = stats_for_config(dataset_stats(store), config)
+    prepare_run_dir(run_dir, opts)  # after the dataset checks: a bad dataset leaves no run folder
 
     mesh = sharding.make_mesh()
     sharding.check_batch_size(tc.batch_size, mesh)
@@ -210,6 +215,7 @@ def train(config: Config, opts: RunOptions = RunOptions()) -> Path:
 
     window: list = []
     t_window, timed = time.perf_counter(), 0
+    saved_step = start
     with warnings.catch_warnings():
         # CPU backends cannot donate buffers; the warning says nothing actionable there.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
@@ -249,12 +255,26 @@ def train(config: Config, opts: RunOptions = RunOptions()) -> Path:
                     new_best = val_loss is not None and (best is None or val_loss < best["val_loss"])
                     if done % tc.ckpt_every == 0 or done == tc.steps or new_best:
                         save(done, val_loss)
-                        if new_best and is_main:
+                        saved_step = done
+                        if new_best:  # every process tracks it, so all call save() in step
                             best = {"step": done, "val_loss": val_loss}
-                            checkpoint.write_best(run_dir, done, val_loss)
+                            if is_main:
+                                checkpoint.write_best(run_dir, done, val_loss)
                         log.plot()
                     if val_loss is not None or done % tc.ckpt_every == 0:
                         t_window, timed = time.perf_counter(), 0  # steps/s counts training only
+        except KeyboardInterrupt:
+            # Ctrl-C: keep the progress made since the last checkpoint; --resume continues exactly.
+            try:
+                at = int(jax.device_get(state.step))
+                if at > saved_step:
+                    save(at, None)
+                    print(f"\ninterrupted: saved step {at}; continue with --resume --run-dir {run_dir}",
+                          file=sys.stderr)
+            except Exception:  # interrupted inside a step: its donated state is gone
+                print(f"\ninterrupted: continue from step {saved_step} with --resume --run-dir {run_dir}",
+                      file=sys.stderr)
+            raise
         finally:
             prefetch.close()
             train_sampler.close()
@@ -278,7 +298,10 @@ def _restore(run_dir: Path, config: Config, fresh, rep):
     params_target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
                                  params_target)
     step, saved, stats, items = checkpoint.restore(
-        run_dir, lambda _: (params_target, state_target), config=config)
+        run_dir, lambda _: (params_target, state_target), config=config, prefer_best=False)
+    if dropped := checkpoint.delete_after(run_dir, step, config.train.keep_checkpoints):
+        warnings.warn(f"deleted unreadable checkpoint(s) {dropped} of {run_dir}", stacklevel=2)
+    _warn_changed_settings(saved, config, run_dir)
     nnx.replace_by_pure_dict(full_state, items["params"])
     graphdef, params, rest = split_model(nnx.merge(full_graphdef, full_state))
     ts = items["train_state"]
@@ -288,6 +311,20 @@ def _restore(run_dir: Path, config: Config, fresh, rep):
     if int(ts["step"]) != step:
         raise checkpoint.CheckpointError(f"{run_dir}: checkpoint {step} records step {int(ts['step'])}")
     return state, ts["rng"], step, stats
+
+
+def _warn_changed_settings(saved: Config, config: Config, run_dir: Path) -> None:
+    """Resuming with other optimisation or data settings works but is no longer exact: say so."""
+    free = {"steps", "log_every", "val_every", "ckpt_every", "keep_checkpoints"}
+    diffs = [f"train.{f.name}: {getattr(saved.train, f.name)!r} -> {getattr(config.train, f.name)!r}"
+             for f in dataclasses.fields(TrainConfig)
+             if f.name not in free and getattr(saved.train, f.name) != getattr(config.train, f.name)]
+    diffs += [f"data.{f.name}: {getattr(saved.data, f.name)!r} -> {getattr(config.data, f.name)!r}"
+              for f in dataclasses.fields(DataConfig)
+              if f.name not in ("num_workers", "prefetch") and getattr(saved.data, f.name) != getattr(config.data, f.name)]
+    if diffs:
+        warnings.warn(f"resuming {run_dir} with settings that differ from the run's ({'; '.join(diffs)}); "
+                      "training continues but will not match an uninterrupted run", stacklevel=3)
 
 
 # ------------------------------------------------------------------------------------- CLI

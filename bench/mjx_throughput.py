@@ -11,7 +11,7 @@ steps/s summed over the batch, with the device, versions and load average. Runs 
 CPU or GPU (needs mujoco + mujoco-mjx importable there).
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (sim must be imported before jax runs)
 
 import argparse
 import json

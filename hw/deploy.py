@@ -88,7 +88,8 @@ def deploy(args: DeployArgs) -> dict:
         loop.policy = runner
         try:
             loop.arm()
-            reached = follow_slowly(bus, lambda: start, speed=args.approach_speed, timeout_s=30.0, hz=args.hz)
+            reached = follow_slowly(bus, lambda: start, speed=args.approach_speed, timeout_s=30.0, hz=args.hz,
+                                    settle=True)
         except (BusError, KeyboardInterrupt) as e:
             bus.torque_off_all()
             raise SystemExit(f"stopped before the policy ran: {e}") from e

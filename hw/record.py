@@ -80,27 +80,31 @@ def rate_labels(hz: float, min_hz: float) -> dict:
     return {"achieved_hz": round(float(hz), 3), "rate_ok": int(hz >= min_hz)}
 
 
-def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: float = 0.05,
-                  timeout_s: float = 10.0, hz: float = 50.0) -> bool:
-    """Bring the follower to a (possibly moving) target at `speed` rad/s before recording, so the
-    first recorded ticks are not a step-clamped catch-up."""
+def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: float = 0.15,
+                  timeout_s: float = 10.0, hz: float = 50.0, settle: bool = False) -> bool:
+    """Bring the follower to a (possibly moving) target at `speed` rad/s: the commanded goal
+    walks from the present position to the target (as ALOHA interpolates its resets), so the
+    motion is smooth although a P-controlled joint sags under gravity. True once the goal is on
+    the target and the arm is within `tol` of it (and, with `settle`, at rest)."""
     period = 1.0 / hz
     deadline = time.perf_counter()
     t_end = deadline + timeout_s
     follower.reset_freshness()
+    goal = None
     while time.perf_counter() < t_end:
         deadline += period
         wait_until(deadline)
         try:
             s = follower.read_state()
-            target = target_fn()
+            target = np.clip(np.asarray(target_fn(), dtype=np.float64), follower.arm.lower, follower.arm.upper)
         except Exception:  # noqa: BLE001 - a missed read just waits for the next tick
             continue
-        err = target - s.qpos
-        if np.all(np.abs(err) < tol):
+        goal = s.qpos.copy() if goal is None else goal
+        goal = goal + np.clip(target - goal, -speed * period, speed * period)
+        follower.write_goal(goal, s.ticks)
+        at_rest = not settle or np.all(np.abs(s.qvel) < 0.05)
+        if np.allclose(goal, target) and at_rest and np.all(np.abs(target - s.qpos) < tol):
             return True
-        goal = s.qpos + np.clip(err, -speed * period, speed * period)
-        follower.write_goal(np.clip(goal, follower.arm.lower, follower.arm.upper), s.ticks)
     return False
 
 

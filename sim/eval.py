@@ -460,6 +460,9 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     from actjax.checkpoint import CheckpointError
 
     args = tyro.cli(Args, args=argv)
+    import logging
+
+    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's read-only notices
     if args.episodes < 1:
         raise SystemExit("--episodes must be >= 1")
     console = Console()

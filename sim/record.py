@@ -14,7 +14,7 @@ time, mean and spread per hidden mode. `<out>/summary.json` holds the success ra
 operator; `run(keys, leader=...)` replays given leader trajectories open loop in the same worlds.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (sim must be imported before jax runs)
 
 import argparse
 import dataclasses

@@ -16,6 +16,12 @@ Normal force = board spring stiffness * deflection. The marker stroke runs along
 axis over [-stroke_half, +stroke_half], split into `n_cells` cells. A cell is wiped when the
 eraser face's centre is over it (within `lateral_tol` of the stroke line) while the normal force is
 above `force_threshold`. Success: at least `coverage_required` of the cells wiped.
+
+Scripted operator (`BoardWipeTeleop`, registered for sim.teleop.make_teleop): descends above the
+stroke start until the eraser is seen to stop on the board, keeps pushing the leader 15-25 mm
+further down, wipes along the stroke until the eraser is seen past its end, lifts. Replaying its
+leader trajectory reproduces the wipe; replaying the follower's own trajectory presses with the
+arm's weight only (about 20-30 N, under the threshold) and fails: the cue ACT-o loses.
 """
 
 from __future__ import annotations

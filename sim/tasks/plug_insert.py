@@ -24,6 +24,12 @@ rollout as one or two press attempts, so the task counts attempts: an attempt st
 follower's fingertips come down on the plug's top (inside its footprint, at or below its upright
 top) and ends when they rise `attempt_release` above it. Metrics: "success_1" (inserted on the
 first attempt), "success" (inserted within <= 2 attempts), "attempts", "inserted".
+
+Scripted operator (`PlugInsertTeleop`): pushes the leaning top from its high side until it looks
+upright (misjudging a 7-10 deg lean as upright with probability 0.2, which then jams and needs a
+second attempt), lifts, comes down on the top and keeps pushing the leader 35-45 mm below it
+until the plug is seen to drop in. Replaying the follower's own trajectory never reaches the
+detent force: the plug stays out.
 """
 
 from __future__ import annotations
@@ -184,7 +190,8 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     residual_good: tuple[float, float] = (0.005, 0.02)  # rad
     residual_bad: tuple[float, float] = (0.12, 0.17)  # rad
     press_depth: tuple[float, float] = (0.035, 0.045)  # leader below the plug's top [m]
-    press_patience_s: float = 0.4  # pressing this long at full depth without insertion = jammed
+    press_speed_gain: float = 2.0  # the press goes down this much faster than the approach
+    press_patience_s: float = 0.3  # pressing this long at full depth without insertion = jammed
     seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
     ease_back_speed: float = 0.01  # m/s, the hand backs off once the plug looks upright
     ease_back_ticks: int = 10
@@ -271,7 +278,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         # PRESS: keep pushing the leader below the top
         top = face + PLUG_HEIGHT  # where the upright plug's top is seen
         press_z = jnp.minimum(ts.anchor[2], top) - p["press_depth"]
-        tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - p["descend_speed"] * dt))
+        press_speed = c.press_speed_gain * p["descend_speed"]
+        tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - press_speed * dt))
         went_in = (f[2] < top - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
             jnp.abs(f_local) < PLUG_HALF[0])
         # RETREAT: straight up and stay
@@ -294,7 +302,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         reacted = (notice >= 0) & (ts.tick - notice >= p["reaction_ticks"])
         ts = ts.replace(tcp=tcp, armed=armed, notice_tick=notice,
                         anchor=jnp.where((ph == DESCEND) & react, f, ts.anchor))
-        full_depth = age * dt > p["press_depth"] / p["descend_speed"] + c.press_patience_s
+        full_depth = age * dt > p["press_depth"] / press_speed + c.press_patience_s
         high = f[2] >= above - c.settle_tol
         transitions = [
             ((ph == TO_SIDE) & there(goal_side), SIDE_DOWN),

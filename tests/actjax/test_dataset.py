@@ -94,7 +94,8 @@ def test_partial_episode_is_skipped_with_warning(tmp_path):
     assert len(again) == 2 and again.length(1) == 12
     # Appending still works and never reuses an existing folder name.
     assert again.append(_episode(rng, 4)) == 2
-    assert len(EpisodeStore.open(tmp_path / "ds")) == 3
+    with pytest.warns(UserWarning, match="incomplete"):
+        assert len(EpisodeStore.open(tmp_path / "ds")) == 3
 
 
 def test_interrupted_write_leaves_no_episode(tmp_path, monkeypatch):
@@ -245,6 +246,10 @@ def test_dataset_config_mismatch_errors(tmp_path):
     six = write_synthetic_dataset(tmp_path / "six", 1, lengths=(5, 6), joint_dim=6)
     with pytest.raises(DatasetError, match="6 joints"):
         Sampler(six, cfg)
+    slow = EpisodeStore.create(tmp_path / "slow", DatasetMeta(fps=30.0))
+    slow.append(_episode(np.random.default_rng(0), 5))
+    with pytest.raises(DatasetError, match="recorded at 30.0 fps but the config expects 50.0"):
+        Sampler(slow, cfg)
     empty = EpisodeStore.create(tmp_path / "empty", DatasetMeta())
     with pytest.raises(DatasetError, match="empty"):
         Sampler(empty, cfg)

@@ -137,9 +137,9 @@ def test_effort_changes_the_chunk_only_for_tau_variants(build, variant, tiny):
     changed = not np.allclose(a, b, atol=1e-6)
     assert changed == Variant(variant).uses_effort
     # The posterior also reads effort (through the same projection) in the +tau variants.
-    action, is_pad = cfg.fake_action(2)
-    _, (mu_a, _) = built.forward(built.state, obs, action, is_pad)
-    _, (mu_b, _) = built.forward(built.state, other, action, is_pad)
+    action, is_pad = cfg.fake_action(2)  # same key: same dropout masks and latent noise
+    _, (mu_a, _) = built.forward(built.state, obs, action, is_pad, KEY, True)
+    _, (mu_b, _) = built.forward(built.state, other, action, is_pad, KEY, True)
     assert (not np.allclose(mu_a, mu_b, atol=1e-6)) == Variant(variant).uses_effort
 
 
@@ -151,8 +151,8 @@ def test_padded_steps_do_not_change_the_loss(build, tiny):
     is_pad[1, 2:] = True  # second sample: only 2 valid steps
     garbage = np.where(is_pad[..., None], 1e3, action).astype(np.float32)
 
-    def loss(action, pred_noise=0.0):
-        pred, (mu, logvar) = built.forward(built.state, obs, action, is_pad)
+    def loss(action, pred_noise=0.0):  # training forward; one key, so the same dropout masks
+        pred, (mu, logvar) = built.forward(built.state, obs, action, is_pad, KEY, True)
         pred = pred + pred_noise * is_pad[..., None]
         return act_loss(pred, action, is_pad, mu, logvar, kl_weight=10.0)[0]
 

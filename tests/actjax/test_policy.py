@@ -164,11 +164,9 @@ def test_controllers_run_the_real_policy_in_scan_and_vmap(state_policy):
                 np.testing.assert_allclose(actions[t], want, rtol=1e-4, atol=1e-5)
         else:
             np.testing.assert_allclose(actions, chunk[:, [0, 1, 0]].transpose(1, 0, 2), rtol=1e-4, atol=1e-5)
-    # vmap over per-env carries gives the batched result.
-    ctrl = policy.controller(temporal_ensemble=True)
-    _, batched = jax.jit(ctrl.step)(policy.params, ctrl.init(2), obs)
+    # vmap over per-env carries gives the batched result (the first step of the last rollout).
     _, mapped = jax.jit(jax.vmap(ctrl.step, in_axes=(None, 0, 0)))(policy.params, ctrl.init(2), obs)
-    np.testing.assert_allclose(mapped, batched, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(mapped, actions[0], rtol=1e-5, atol=1e-6)
 
 
 def test_controller_follows_runtime_config(policy):

@@ -22,7 +22,7 @@ from actjax import checkpoint
 from actjax.config import get_config
 from actjax.dataset import DatasetError, DatasetMeta, EpisodeStore
 from actjax.dataset.synthetic import write_synthetic_dataset
-from actjax.train import RunError, RunOptions, parse_args, train
+from actjax.train import DEFAULT_CONFIG, RunError, RunOptions, parse_args, train
 
 REPO = Path(__file__).resolve().parents[2]
 # The training settings every test here uses, so they share one compiled train step.
@@ -91,7 +91,7 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     deadline = time.time() + 300
-    while not (run / "checkpoints" / "20").exists():
+    while not (run / "checkpoints" / "40").exists():
         assert child.poll() is None, child.stdout.read().decode()[-3000:]
         assert time.time() < deadline, "no checkpoint within 300 s"
         time.sleep(0.05)
@@ -99,9 +99,17 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     child.wait()
     killed_at = max(_train_losses(run))
     assert killed_at < steps, "the run finished before it could be killed"
+    # Also damage the newest checkpoint: the resume must fall back to the previous one.
+    latest = max(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    damaged = [p for p in (run / "checkpoints" / str(latest) / "params").rglob("*")
+               if p.is_file() and "/d/" in str(p) and p.stat().st_size > 64]
+    assert damaged
+    for p in damaged:
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
     resumed = subprocess.run(cmd + ["--resume"], env=_env(jax_cache), cwd=tmp_path,
                              capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert f"step {latest}" in resumed.stderr and "fell back to step" in resumed.stderr
     assert "resuming" in resumed.stderr
     # Reference: the same run uninterrupted, in this process.
     ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=20),
@@ -190,10 +198,11 @@ def test_dataset_that_does_not_fit_is_refused(tmp_path):
     six = write_synthetic_dataset(tmp_path / "six", 2, lengths=(5, 6), joint_dim=6)
     with pytest.raises(DatasetError, match="6 joints"):
         train(_config(six.path), RunOptions(run_dir=tmp_path / "r1"))
+    assert not (tmp_path / "r1").exists()  # refused before any run folder is made
     EpisodeStore.create(tmp_path / "empty", DatasetMeta())
     with pytest.raises(DatasetError, match="empty"):
         train(_config(tmp_path / "empty"), RunOptions(run_dir=tmp_path / "r2"))
-    with pytest.raises(DatasetError, match="no actjax dataset"):
+    with pytest.raises(DatasetError, match="does not exist; pass --data.path"):
         train(_config(tmp_path / "missing"), RunOptions(run_dir=tmp_path / "r3"))
 
 
@@ -224,6 +233,6 @@ def test_cli_parses_config_and_overrides(tmp_path):
     assert cfg.name == "aloha_solo_act" and cfg.train.steps == 7
     assert cfg.model.compute_dtype == "bfloat16" and opts.overwrite and opts.run_dir == tmp_path
     cfg, _ = parse_args([])
-    assert cfg.name == "debug"
+    assert cfg.name == DEFAULT_CONFIG
     with pytest.raises(KeyError, match="Did you mean"):
         parse_args(["--config", "aloha_solo_act_o_ta"])

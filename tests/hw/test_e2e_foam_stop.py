@@ -37,7 +37,8 @@ def test_deploy_completes_foam_stop_on_emulated_mujoco_arm():
 
     task = sim_tasks.make("foam_stop")
     start = np.asarray(task.start_command(None), dtype=float)
-    with EmulatorProcess([mujoco_follower_bus("foam_stop", seed=1)], latency_ms=1.0) as emu:
+    # real-time scheduling where allowed: the servos of a real arm do not share the host's CPU
+    with EmulatorProcess([mujoco_follower_bus("foam_stop", seed=1)], latency_ms=1.0, rt_priority=50) as emu:
         seen, stop = [], threading.Event()
 
         def watch():  # the experimenter: task metrics while the policy runs
@@ -54,7 +55,7 @@ def test_deploy_completes_foam_stop_on_emulated_mujoco_arm():
         result = deploy(DeployArgs(checkpoint=RUN, port=emu.ports["follower"], arm="vx300s_sim",
                                    seconds=task.config.episode_seconds, start_pose=tuple(start),
                                    env_state=f"emulator:{emu.control_path}", approach_speed=0.5,
-                                   watchdog_20ms=25))
+                                   watchdog_20ms=25, rt_priority=50))
         stop.set()
         th.join()
     assert result["reason"] == "completed", result

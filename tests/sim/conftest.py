@@ -4,10 +4,10 @@ An MJX compile costs 15-40 s on the 2-core CI machine (minutes when it is loaded
 that needs episodes of a task takes them from `demos(name)`; replays reuse the same compiled
 program (`Rollout.run(keys, leader=...)`)."""
 
-import sim  # noqa: F401  (XLA_FLAGS before jax initialises)
 import jax
 import pytest
 
+import sim  # noqa: F401  (XLA_FLAGS before jax initialises)
 from sim.record import episode_keys, get_rollout
 
 BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)

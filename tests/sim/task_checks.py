@@ -1,21 +1,18 @@
 """Checks every registered task must pass, shared by the per-task test modules."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-
 from conftest import BATCH
 
 
-def check_reset_step_shapes(task):
-    """Jitted reset/step, observation keys, shapes and dtypes (ARCHITECTURE observation dict)."""
-    state = jax.jit(task.reset)(jax.random.key(0))
+def check_reset_step_shapes(task, states):
+    """Jitted (vmapped) reset: observation keys, shapes and dtypes (ARCHITECTURE observation
+    dict); the jitted step is exercised by every rollout (`check_rollout_finite`)."""
     want = {"qpos": (7,), "qvel": (7,), "effort": (7,), "env_state": (task.env_state_dim,)}
-    assert {k: v.shape for k, v in state.obs.items()} == want
-    assert all(v.dtype == jnp.float32 for v in state.obs.values())
-    assert not bool(state.done)
-    assert "success" in state.metrics and "nan" in state.metrics
-    return state
+    assert {k: v.shape[1:] for k, v in states.obs.items()} == want
+    assert all(v.dtype == jnp.float32 for v in states.obs.values())
+    assert not np.asarray(states.done).any()
+    assert "success" in states.metrics and "nan" in states.metrics
 
 
 def check_rollout_finite(demo):

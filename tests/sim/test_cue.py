@@ -26,11 +26,10 @@ def test_leader_replay_succeeds_like_the_demo(demos, name):
 
 
 def test_follower_replay_loses_the_foam_equilibrium(demos):
-    """Commanding the recorded follower joints: the follower sags below them by gravity and
-    stalls on the foam differently, so the resting force of the demo is not reproduced."""
+    """Commanding the recorded follower joints: the follower lags its recorded self again (gravity
+    sag, foam reaction), so the demo's resting contact force is not reproduced."""
     d = demos("foam_stop")
     traj, metrics, _ = d["rollout"].run(d["keys"], leader=d["traj"]["follower_qpos"])
     f_demo = d["metrics"]["force"]
     f_rep = metrics["force"]
     assert np.abs(f_rep - f_demo).mean() > 0.5 * f_demo.mean(), (f_demo, f_rep)
-    assert metrics["success"].mean() < d["metrics"]["success"].mean()

@@ -1,17 +1,19 @@
 """foam_stop: jitted reset/step, shapes, finite scripted episodes, randomisation, hidden heights,
-scripted-demo success and the effort cue across heights."""
+scripted-demo success and the contact in the effort reading at every height."""
 
 import numpy as np
 import pytest
 import task_checks as checks
 
+from sim.wrench import episode_wrench
+
 NAME = "foam_stop"
 pytestmark = pytest.mark.slow  # compiles the task's rollout program once per session
 
 
-def test_reset_and_step_are_jitted_with_architecture_shapes(demos):
-    task = demos(NAME)["task"]
-    checks.check_reset_step_shapes(task)
+def test_reset_and_step_are_jitted_with_architecture_shapes(demos, resets):
+    task, states = resets(NAME)
+    checks.check_reset_step_shapes(task, states)
     checks.check_rollout_finite(demos(NAME))  # the rollout scans the jitted step
 
 
@@ -41,15 +43,16 @@ def test_scripted_operator_stops_at_light_contact(demos):
     assert (m["max_compression"] < d["task"].config.max_compression).all()
 
 
-def test_effort_differs_across_heights_at_contact(demos):
-    """Resting on a lower block puts the arm in another pose: the held effort differs by mode,
-    clearly beyond the spread within a mode (this is what lets *_tau variants tell heights)."""
+def test_effort_registers_the_contact_at_every_height(demos):
+    """The effort reading, gravity removed through the wrench proxy (J^T)^+ (tau - g), shows the
+    tool pressing down at rest on every block height, and nothing while hovering above it."""
     d = demos(NAME)
-    eff = d["traj"]["follower_effort"][:, -25:, :6].mean(1)  # last 0.5 s, at rest in contact
-    modes = d["modes"]
-    present = [i for i in range(3) if (modes == i).sum() >= 2]
-    assert len(present) >= 2, modes
-    means = np.stack([eff[modes == i].mean(0) for i in present])
-    spread = max(eff[modes == i].std(0).max() for i in present)
-    gap = np.abs(means[:, None] - means[None]).max(-1)  # largest joint gap between two modes
-    assert gap[np.triu_indices(len(present), 1)].min() > 2 * spread, (means, spread)
+    task, traj, modes = d["task"], d["traj"], d["modes"]
+    for i in range(len(modes)):
+        t1 = int(np.argmax(traj["phase"][i] == 1))  # hovering: the descent starts >= 10 ticks later
+        idx = np.r_[t1 + 3:t1 + 9, task.episode_steps - 25:task.episode_steps]
+        w = episode_wrench(traj["follower_qpos"][i, idx], traj["follower_effort"][i, idx],
+                           model=task.mj_model)
+        hover, rest = w[:6, 2].mean(), w[6:, 2].mean()
+        assert abs(hover) < 2.5, (i, modes[i], hover)
+        assert rest < -2.5, (i, modes[i], rest, d["metrics"]["force"][i])

@@ -4,13 +4,13 @@ import os
 import subprocess
 import sys
 
-import sim  # noqa: F401
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+import sim  # noqa: F401
 from sim import robot, servo
 from sim.robot import JOINT_NAMES, Kinematics, Robot, load_model
 
@@ -64,7 +64,7 @@ def test_fk_matches_mujoco_and_ik_points_the_tool_down(model):
         np.testing.assert_allclose(rot, d.site_xmat[rb.tcp_site].reshape(3, 3), atol=1e-5)
     targets = np.array([[0.36, 0.0, 0.10], [0.32, 0.06, 0.05], [0.40, -0.06, 0.15]], np.float32)
     qs = np.asarray(kin.ik_tool_down(targets))
-    for q, tgt in zip(qs, targets):
+    for q, tgt in zip(qs, targets, strict=True):
         d.qpos[rb.qpos_adr[:6]] = q
         mujoco.mj_kinematics(model, d)
         np.testing.assert_allclose(d.site_xpos[rb.tcp_site], tgt, atol=1e-4)

@@ -1,11 +1,11 @@
 """End-effector wrench proxy F = (J^T)^+ (tau - g): recovers a known static load, numpy == JAX."""
 
-import sim  # noqa: F401
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+import sim  # noqa: F401
 from sim import robot, wrench
 from sim.servo import ServoConfig
 
