@@ -255,6 +255,8 @@ class BenchArgs:
     compute_dtype: str | None = None
     # Benchmark a trained run instead (its config decides cameras; --cameras is ignored).
     run_dir: str | None = None
+    # Also write the rows (and machine, load) as JSON here.
+    out: str | None = None
 
 
 def _camera_config(config: Config, n: int, image_size, compute_dtype) -> Config:
@@ -313,7 +315,19 @@ def bench(args: BenchArgs) -> list[dict]:
         )
     console.print(table)
     console.print(f"runs per setting: {args.runs}; jax {jax.__version__}; devices {jax.devices()}; {_machine()}")
-    console.print(f"load average (1/5/15 min) before: {load_before}, after: {_loadavg()}")
+    load_after = _loadavg()
+    console.print(f"load average (1/5/15 min) before: {load_before}, after: {load_after}")
+    if args.out:
+        import json
+
+        report = {
+            "config": args.config, "batch": args.batch, "runs": args.runs, "rows": rows,
+            "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
+            "machine": _machine(), "load_before": load_before, "load_after": load_after,
+            "jax": jax.__version__, "compute_dtype": args.compute_dtype or "config default",
+        }
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
     return rows
 
 

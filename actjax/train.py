@@ -13,7 +13,6 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
-import functools
 import math
 import shutil
 import sys
@@ -25,7 +24,7 @@ import jax
 import numpy as np
 
 from actjax import checkpoint
-from actjax.config import CONFIGS, Config, DataConfig, RuntimeConfig, TrainConfig, get_config
+from actjax.config import CONFIGS, Config, DataConfig, TrainConfig, get_config
 from actjax.dataset import (
     DatasetError,
     EpisodeStore,
@@ -36,6 +35,7 @@ from actjax.dataset import (
     stats_for_config,
 )
 from actjax.metrics_log import MetricsLog
+from actjax.train_state import build_model, compiled_steps, step_config  # noqa: F401 (API)
 
 # The config `python -m actjax.train` trains when --config is not given.
 DEFAULT_CONFIG = "foam_stop_act_o_tau"  # trains on the shipped data/examples/foam_stop
@@ -78,47 +78,6 @@ def prepare_run_dir(run_dir: Path, opts: RunOptions) -> None:
         raise RunError(f"--resume: run folder {run_dir} does not exist; pass the --run-dir of the "
                        "run to continue (or drop --resume to start a new one)")
     run_dir.mkdir(parents=True, exist_ok=True)
-
-
-def build_model(config: Config):
-    """Freshly initialised ACT (seeded by train.seed), with pretrained backbone weights if set."""
-    from flax import nnx
-
-    from actjax.model import init_model
-
-    model = init_model(config.model, config.train.seed)
-    if config.model.backbone_weights:
-        from actjax.convert import load_backbone_weights  # written by the interop package
-
-        graphdef, state = nnx.split(model)
-        pure = load_backbone_weights(nnx.to_pure_dict(state), config.model.backbone_weights)
-        nnx.replace_by_pure_dict(state, pure)
-        model = nnx.merge(graphdef, state)
-    return model
-
-
-def step_config(config: Config) -> Config:
-    """`config` with the fields train_step/eval_step don't read set to defaults, so runs that
-    differ only in data, length or logging share one compiled program (in-process cache)."""
-    t = config.train
-    train_fields = dataclasses.replace(
-        TrainConfig(), batch_size=t.batch_size, lr=t.lr, lr_backbone=t.lr_backbone,
-        weight_decay=t.weight_decay, grad_clip=t.grad_clip, kl_weight=t.kl_weight, loss=t.loss)
-    return dataclasses.replace(config, name="", data=DataConfig(), train=train_fields,
-                               runtime=RuntimeConfig())
-
-
-@functools.lru_cache(maxsize=8)
-def compiled_steps(config: Config, mesh):
-    """(jitted train_step, jitted eval_step) for `config` on `mesh`: batch split, state replicated."""
-    from actjax import sharding
-    from actjax.train_state import eval_step, train_step
-
-    rep, data = sharding.replicated(mesh), sharding.batch_sharding(mesh)
-    step_fn = jax.jit(functools.partial(train_step, config), in_shardings=(rep, rep, data),
-                      out_shardings=(rep, rep), donate_argnums=(1,))
-    eval_fn = jax.jit(functools.partial(eval_step, config), in_shardings=(rep, data), out_shardings=rep)
-    return step_fn, eval_fn
 
 
 def _mean_metrics(rows: list[dict]) -> dict:

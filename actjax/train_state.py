@@ -6,12 +6,15 @@ inside the jitted step. `rest` holds non-trainable state (frozen BatchNorm stati
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx, struct
 
-from actjax.config import Config, TrainConfig
+from actjax.config import Config, DataConfig, RuntimeConfig, TrainConfig
 from actjax.model import ACT, act_loss
 from actjax.normalize import NormStats
 
@@ -96,3 +99,41 @@ def eval_step(config: Config, state: TrainState, batch: dict) -> dict:
 def model_pure_dict(state: TrainState) -> dict:
     """The model's full state (params + frozen statistics) as a pure dict, for checkpoints."""
     return nnx.to_pure_dict(nnx.merge_state(state.params, state.rest))
+
+
+def build_model(config: Config):
+    """Freshly initialised ACT (seeded by train.seed), with pretrained backbone weights if set."""
+    from actjax.model import init_model
+
+    model = init_model(config.model, config.train.seed)
+    if config.model.backbone_weights:
+        from actjax.convert import load_backbone_weights  # written by the interop package
+
+        graphdef, state = nnx.split(model)
+        pure = load_backbone_weights(nnx.to_pure_dict(state), config.model.backbone_weights)
+        nnx.replace_by_pure_dict(state, pure)
+        model = nnx.merge(graphdef, state)
+    return model
+
+
+def step_config(config: Config) -> Config:
+    """`config` with the fields train_step/eval_step don't read set to defaults, so runs that
+    differ only in data, length or logging share one compiled program (in-process cache)."""
+    t = config.train
+    train_fields = dataclasses.replace(
+        TrainConfig(), batch_size=t.batch_size, lr=t.lr, lr_backbone=t.lr_backbone,
+        weight_decay=t.weight_decay, grad_clip=t.grad_clip, kl_weight=t.kl_weight, loss=t.loss)
+    return dataclasses.replace(config, name="", data=DataConfig(), train=train_fields,
+                               runtime=RuntimeConfig())
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_steps(config: Config, mesh):
+    """(jitted train_step, jitted eval_step) for `config` on `mesh`: batch split, state replicated."""
+    from actjax import sharding
+
+    rep, data = sharding.replicated(mesh), sharding.batch_sharding(mesh)
+    step_fn = jax.jit(functools.partial(train_step, config), in_shardings=(rep, rep, data),
+                      out_shardings=(rep, rep), donate_argnums=(1,))
+    eval_fn = jax.jit(functools.partial(eval_step, config), in_shardings=(rep, data), out_shardings=rep)
+    return step_fn, eval_fn

@@ -67,13 +67,13 @@ def main(argv=None):
         res = sim_eval.evaluate_controller(task, ctrl, params, episodes=n, seed=0,
                                            variant=config.variant.value,
                                            obs_keys=sim_eval.obs_keys_for(config),
-                                           show_progress=False, cache_key="bench")
+                                           show_progress=False, cache_key="bench", force_x=False)
         times = [res.seconds_run]
         for _ in range(args.repeats - 1):  # same program, cached
             times.append(sim_eval.evaluate_controller(
                 task, ctrl, params, episodes=n, seed=1, variant=config.variant.value,
                 obs_keys=sim_eval.obs_keys_for(config), show_progress=False,
-                cache_key="bench").seconds_run)
+                cache_key="bench", force_x=False).seconds_run)
         best = min(times)
         rows.append({"N": n, "T": task.episode_steps, "n_substeps": task.n_substeps,
                      "compile_s": round(res.seconds_compile, 1), "run_s": round(best, 3),

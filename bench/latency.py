@@ -48,7 +48,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
-from reference_lerobot import LoadMeter, read_proc_stat, summarize  # noqa: E402
+from reference_lerobot import LoadMeter, own_cpu_s, read_proc_stat, summarize  # noqa: E402
 
 SIZES = {"480x640": (480, 640), "240x320": (240, 320)}
 MD_BEGIN = "<!-- bench/latency.py:begin -->"
@@ -83,11 +83,11 @@ def build_actjax_config(args):
 
 
 def run_actjax_worker(args) -> dict:
+    """Time `Policy.infer_chunk` (numpy in, numpy out, normalisation included) at batch 1."""
     import jax
     import numpy as np
-    from flax import nnx
 
-    from actjax.model import ACT
+    from actjax.policy import Policy
 
     if args.compilation_cache:
         jax.config.update("jax_compilation_cache_dir", args.compilation_cache)
@@ -95,42 +95,27 @@ def run_actjax_worker(args) -> dict:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     config = build_actjax_config(args)
     t0 = time.perf_counter()
-    model = ACT(config.model, rngs=nnx.Rngs(args.seed))
-    graphdef, state = nnx.split(model)
+    policy = Policy.random_init(config, seed=args.seed, warmup_batch=None)
     build_s = time.perf_counter() - t0
     obs = config.model.fake_obs(1, seed=args.seed)
 
-    def forward(state, obs):
-        pred, _ = nnx.merge(graphdef, state)(obs)
-        return pred
-
-    # Compile explicitly so compile time is separate from the first execution.
     t0 = time.perf_counter()
-    lowered = jax.jit(forward).lower(state, obs)
-    lower_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - t0
-
-    def call():
-        # host numpy in, host numpy out: what a control loop sees
-        return np.asarray(compiled(state, obs))
-
-    t0 = time.perf_counter()
-    out = call()
+    out = policy.infer_chunk(obs)  # traces, compiles and runs once
     first_s = time.perf_counter() - t0
     assert out.shape == (1, config.model.chunk, config.model.action_dim), out.shape
     if not np.isfinite(out).all():
         raise RuntimeError("actjax produced non-finite actions on random weights; the model is broken")
     for _ in range(args.warmup):
-        call()
-    times = []
+        policy.infer_chunk(obs)
+    times, cpu = [], []
     with LoadMeter() as load:
         t_start = time.perf_counter()
         while len(times) < args.runs or time.perf_counter() - t_start < args.min_time:
+            c0 = own_cpu_s()
             t0 = time.perf_counter()
-            call()
+            policy.infer_chunk(obs)
             times.append(time.perf_counter() - t0)
+            cpu.append(own_cpu_s() - c0)
     return {
         "impl": "actjax",
         "mode": "latency",
@@ -142,11 +127,10 @@ def run_actjax_worker(args) -> dict:
         "affinity": sorted(os.sched_getaffinity(0)),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "build_s": round(build_s, 3),
-        "lower_s": round(lower_s, 3),
-        "compile_s": round(compile_s, 3),
-        "first_call_s": round(first_s, 4),
+        "compile_s": round(first_s, 3),  # first call: trace + compile + one run
         "times_s": [round(t, 6) for t in times],
         **summarize(times),
+        "cpu_median_ms": round(1e3 * sorted(cpu)[len(cpu) // 2], 3),
         "load": load.result,
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
     }
@@ -215,54 +199,67 @@ def fmt_case(c) -> str:
     return f"{c['cameras']} cam" + (f" {c['height']}×{c['width']}" if c["cameras"] else " (state only)")
 
 
+def _cells(r) -> list[str]:
+    a, l, b = r["actjax"], r.get("lerobot"), r.get("baseline")
+    cells = [str(r["threads"]), fmt_case(r), f"{a['median_ms']:.2f}", f"{a['p90_ms']:.2f}", f"{a['max_ms']:.2f}",
+             f"{a['cpu_median_ms']:.1f}", f"{a['compile_s']:.1f}", f"{a['load']['foreign_cores']:.2f}"]
+    if l:
+        cells += [f"{l['median_ms']:.2f}", f"{l['p90_ms']:.2f}", f"{l['max_ms']:.2f}", f"{l['cpu_median_ms']:.1f}",
+                  f"{l['load']['foreign_cores']:.2f}", f"{r['ratio']:.3f}", f"{a['cpu_median_ms'] / l['cpu_median_ms']:.3f}"]
+    else:
+        cells += ["-"] * 7
+    if b:
+        cells += [f"{b['median_ms']:.2f}", f"{b['cpu_median_ms']:.1f}", f"{b['load']['foreign_cores']:.2f}"]
+    return cells
+
+
+COLUMNS = ["threads", "case", "actjax median", "p90", "max", "CPU ms/call", "compile s", "other load",
+           "LeRobot median", "p90", "max", "CPU ms/call", "other load", "ratio (wall)", "ratio (CPU)"]
+BASELINE_COLUMNS = ["actjax f32 baseline median", "CPU ms/call", "other load"]
+
+
 def render_table(rows, console):
     from rich.table import Table
 
     t = Table(title="chunk inference latency, batch 1, CPU (ms)")
-    for col in ("thr", "case", "actjax med", "p90", "max", "compile s", "other load",
-                "LeRobot med", "p90", "max", "other load", "ratio"):
+    cols = COLUMNS + (BASELINE_COLUMNS if any("baseline" in r for r in rows) else [])
+    for col in cols:
         t.add_column(col, justify="right")
     for r in rows:
-        a, l = r["actjax"], r.get("lerobot")
-        cells = [str(r["threads"]), fmt_case(r), f"{a['median_ms']:.2f}", f"{a['p90_ms']:.2f}",
-                 f"{a['max_ms']:.2f}", f"{a['compile_s']:.1f}", f"{a['load']['foreign_cores']:.2f}"]
-        if l:
-            cells += [f"{l['median_ms']:.2f}", f"{l['p90_ms']:.2f}", f"{l['max_ms']:.2f}",
-                      f"{l['load']['foreign_cores']:.2f}", f"{r['ratio']:.3f}"]
-        else:
-            cells += ["-"] * 5
-        t.add_row(*cells)
+        t.add_row(*_cells(r)[: len(cols)])
     console.print(t)
 
 
 def markdown(report) -> str:
     m = report["meta"]
+    rows = report["rows"]
+    cols = COLUMNS + (BASELINE_COLUMNS if any("baseline" in r for r in rows) else [])
     lines = [
         MD_BEGIN,
         "## actjax vs LeRobot: CPU chunk-inference latency (bench/latency.py)",
         "",
-        f"Run {m['finished_utc']} on {m['machine']}; {m['actjax_versions']} vs {m.get('lerobot_versions', 'no reference')}. "
-        f"Batch 1, one {m['chunk']}-step chunk, random weights, paper config ACT-o+τ with 1 decoder layer "
-        f"(decoder output \"first\"), actjax compute dtype {m['compute_dtype']}"
-        + (f", extra XLA flags `{m['extra_xla_flags']}`" if m["extra_xla_flags"] else "")
-        + f". ≥{m['runs']} timed calls (and ≥{m['min_time']} s) after {m['warmup']} warm-up calls per case; "
-        "cases alternate actjax / LeRobot in one run. *Other load* = cores' worth of CPU time used by other "
-        "processes while the case was timed (0 = quiet, 1 = one core taken). Ratio = actjax median / LeRobot median.",
+        f"Run {m['started_utc']} – {m['finished_utc']} on {m['machine']}; {m['actjax_versions']} vs "
+        f"{m.get('lerobot_versions', 'no reference')}. Batch 1, one {m['chunk']}-step chunk, random weights, "
+        "paper config ACT-o+τ with 1 decoder layer (decoder output \"first\"); actjax times "
+        f"`Policy.infer_chunk` (numpy in/out, normalisation inside) with compute dtype {m['compute_dtype']}"
+        + (f" and XLA flags `{m['extra_xla_flags']}`" if m["extra_xla_flags"] else "")
+        + "; LeRobot times `ACTPolicy.predict_action_chunk` (inputs already normalised). "
+        f"≥{m['runs']} timed calls (and ≥{m['min_time']} s) after {m['warmup']} warm-up calls per case; "
+        "cases alternate actjax / LeRobot in one run, each worker pinned with taskset. *Other load* = cores' "
+        "worth of CPU time used by other processes while the case was timed (0 = quiet, 1 = one core taken). "
+        "*CPU ms/call* = the worker's own CPU time per call (all its threads). Ratio = actjax / LeRobot "
+        "of the medians (wall) and of CPU ms/call. Compile = actjax's first call (trace + compile + run), "
+        "LeRobot's build + first call.",
         "",
-        "| threads | case | actjax median | p90 | max | compile (s) | other load | LeRobot median | p90 | max | other load | ratio |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| " + " | ".join(cols) + " |",
+        "|" + "|".join("---" if c == "case" else "---:" for c in cols) + "|",
     ]
-    for r in report["rows"]:
-        a, l = r["actjax"], r.get("lerobot")
-        row = (f"| {r['threads']} | {fmt_case(r)} | {a['median_ms']:.2f} ms | {a['p90_ms']:.2f} | {a['max_ms']:.2f} | "
-               f"{a['compile_s']:.1f} | {a['load']['foreign_cores']:.2f} | ")
-        if l:
-            row += (f"{l['median_ms']:.2f} ms | {l['p90_ms']:.2f} | {l['max_ms']:.2f} | "
-                    f"{l['load']['foreign_cores']:.2f} | **{r['ratio']:.3f}** |")
-        else:
-            row += "- | - | - | - | - |"
-        lines.append(row)
-    lines += ["", f"Load average at start / end: {m['loadavg_start']} / {m['loadavg_end']}. "
+    for r in rows:
+        cells = _cells(r)[: len(cols)]
+        if r.get("lerobot"):
+            cells[13] = f"**{cells[13]}**"
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", f"Load average (1/5/15 min) at start / end: {m['loadavg_start']} / {m['loadavg_end']}. "
               f"Raw per-call times: `{m['json']}`.", MD_END]
     return "\n".join(lines)
 
@@ -294,7 +291,7 @@ def orchestrate(args) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    console = Console()
+    console = Console(width=220)
     if args.reference_python and not Path(args.reference_python).exists():
         raise SystemExit(
             f"--reference-python {args.reference_python} does not exist; make the venv as this "
@@ -328,6 +325,12 @@ def orchestrate(args) -> int:
                 a_cmd += ["--compilation-cache", args.compilation_cache]
             a = run_worker(a_cmd, env, args.timeout)
             row = dict(case, core=core, actjax=a)
+            if args.baseline:
+                # the unoptimised path in the same run: float32, no extra XLA flags
+                progress.update(task, description=f"{case['threads']} thr, {fmt_case(case)}: actjax f32 baseline")
+                b_env, _ = case_env_and_prefix(case["threads"], core, "")
+                b_cmd = prefix + me + ["--worker", "actjax", "--compute-dtype", "float32", "--config", args.config] + wargs
+                row["baseline"] = run_worker(b_cmd, b_env, args.timeout)
             meta["actjax_versions"] = f"actjax on jax {a['versions']['jax']} (Python {a['versions']['python']})"
             if ref:
                 progress.update(task, description=f"{case['threads']} thr, {fmt_case(case)}: LeRobot")
@@ -374,6 +377,8 @@ def parse_args(argv=None):
     p.add_argument("--min-time", type=float, default=1.0, help="least seconds of timed calls per case")
     p.add_argument("--compute-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for the actjax workers")
+    p.add_argument("--baseline", action="store_true",
+                   help="also time actjax in float32 without extra XLA flags (before/after in one run)")
     p.add_argument("--compilation-cache", default=None, help="persistent JAX compilation cache folder")
     p.add_argument("--json", default=str(HERE / "latency_cpu.json"))
     p.add_argument("--results-md", default=str(HERE / "RESULTS.md"),

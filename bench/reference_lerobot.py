@@ -56,7 +56,7 @@ def read_proc_stat() -> dict[str, tuple[int, int]]:
     return out
 
 
-def _own_cpu_s() -> float:
+def own_cpu_s() -> float:
     """This process's user + system CPU seconds (all threads), microsecond resolution."""
     import resource
 
@@ -74,13 +74,13 @@ class LoadMeter:
 
     def __enter__(self):
         self._stat0 = read_proc_stat()
-        self._times0 = _own_cpu_s()
+        self._times0 = own_cpu_s()
         self._t0 = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
         stat1 = read_proc_stat()
-        times1 = _own_cpu_s()
+        times1 = own_cpu_s()
         wall = time.perf_counter() - self._t0
         hz = os.sysconf("SC_CLK_TCK")
         per_cpu = {}
@@ -243,15 +243,17 @@ def run_latency(args) -> dict:
     with torch.inference_mode():
         for _ in range(args.warmup):
             policy.predict_action_chunk(batch)
-        times = []
+        times, cpu = [], []
         with LoadMeter() as load:
             t_start = time.perf_counter()
             # at least --runs calls and at least --min-time seconds, so short cases still span
             # enough /proc/stat ticks (10 ms) for the load figure to mean something
             while len(times) < args.runs or time.perf_counter() - t_start < args.min_time:
+                c0 = own_cpu_s()
                 t0 = time.perf_counter()
                 policy.predict_action_chunk(batch)
                 times.append(time.perf_counter() - t0)
+                cpu.append(own_cpu_s() - c0)
     return {
         "impl": "lerobot",
         "mode": "latency",
@@ -265,6 +267,8 @@ def run_latency(args) -> dict:
         "first_call_s": round(first_s, 4),
         "times_s": [round(t, 6) for t in times],
         **summarize(times),
+        # this process's CPU time per call (all threads): robust to other load, not a latency
+        "cpu_median_ms": round(1e3 * sorted(cpu)[len(cpu) // 2], 3),
         "load": load.result,
         "versions": versions(),
     }

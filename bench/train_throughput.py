@@ -12,6 +12,7 @@ data loader. Runs unchanged on CPU and GPU; uses every visible device (batch spl
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import os
@@ -28,8 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from actjax import sharding  # noqa: E402
 from actjax.config import get_config  # noqa: E402
 from actjax.normalize import NormStats  # noqa: E402
-from actjax.train import build_model, compiled_steps, step_config  # noqa: E402
-from actjax.train_state import init_train_state  # noqa: E402
+from actjax.train_state import build_model, compiled_steps, init_train_state, step_config  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 BEGIN, END = "<!-- train_throughput:begin -->", "<!-- train_throughput:end -->"
@@ -40,7 +40,13 @@ HEADER = ("| date (UTC) | machine | config | batch | dtype | compile s | steps/s
 def machine() -> str:
     d = jax.devices()[0]
     if d.platform == "cpu":
-        return f"{platform.processor() or platform.machine()} CPU x{os.cpu_count()} ({jax.device_count()} device)"
+        model = platform.machine()
+        with contextlib.suppress(OSError):
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+        return f"{model}, {os.cpu_count()} cores, CPU only"
     return f"{jax.device_count()}x {d.device_kind}"
 
 

@@ -22,8 +22,7 @@ import tyro
 
 from hw.arms import ARMS
 from hw.bus import BusError, DynamixelBus
-from hw.loop import ControllerPolicy, ControlLoop, ThreadedChunkPolicy
-from hw.record import follow_slowly
+from hw.loop import ControllerPolicy, ControlLoop, ThreadedChunkPolicy, move_to
 from hw.sources import check_sources, parse_source
 
 
@@ -43,6 +42,7 @@ class DeployArgs:
     sysfs_root: str = "/sys"  # where the USB latency timer is read (tests point it elsewhere)
     watchdog_20ms: int = 10  # servo Bus Watchdog, units of 20 ms (the servos stop if we go quiet)
     rt_priority: int | None = None  # SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE)
+    max_read_failures: int = 5  # failed/stale reads in a row that stop the run
     out_json: Path | None = None  # write the loop report here
 
 
@@ -72,7 +72,7 @@ def deploy(args: DeployArgs) -> dict:
     with bus:
         bus.configure()
         loop = ControlLoop(bus, None, hz=args.hz, sources=sources, watchdog_20ms=args.watchdog_20ms,
-                           rt_priority=args.rt_priority)
+                           rt_priority=args.rt_priority, max_read_failures=args.max_read_failures)
         obs = loop.observation(bus.read_state())
         t = time.perf_counter()
         if args.threaded_inference:
@@ -88,7 +88,7 @@ def deploy(args: DeployArgs) -> dict:
         loop.policy = runner
         try:
             loop.arm()
-            reached = follow_slowly(bus, lambda: start, speed=args.approach_speed, timeout_s=30.0, hz=args.hz,
+            reached = move_to(bus, lambda state: start, speed=args.approach_speed, timeout_s=30.0, hz=args.hz,
                                     settle=True)
         except (BusError, KeyboardInterrupt) as e:
             bus.torque_off_all()

@@ -254,6 +254,35 @@ class LoopStats:
         }
 
 
+def move_to(bus: DynamixelBus, target_fn: Callable[[ArmState], np.ndarray], speed: float = 0.5,
+            tol: float = 0.15, timeout_s: float = 10.0, hz: float = 50.0, settle: bool = False) -> bool:
+    """Bring the arm to a (possibly moving) target `target_fn(state)` at `speed` rad/s: the goal
+    walks from the present position to the target (as ALOHA interpolates its resets), so the
+    motion is smooth although a P-controlled joint sags under gravity. True once the goal is on
+    the target and the arm is within `tol` of it (and, with `settle`, at rest)."""
+    period = 1.0 / hz
+    deadline = time.perf_counter()
+    t_end = deadline + timeout_s
+    bus.reset_freshness()
+    goal = None
+    while time.perf_counter() < t_end:
+        deadline += period
+        wait_until(deadline)
+        try:
+            s = bus.read_state()
+            target = np.clip(np.asarray(target_fn(s), dtype=np.float64), bus.arm.lower, bus.arm.upper)
+        except BusError:  # a missed read just waits for the next tick
+            continue
+        goal = s.qpos.copy() if goal is None else goal
+        goal = goal + np.clip(target - goal, -speed * period, speed * period)
+        bus.write_goal(goal, s.ticks)
+        at_rest = not settle or np.all(np.abs(s.qvel) < 0.05)
+        if np.allclose(goal, target) and at_rest and np.all(np.abs(target - s.qpos) < tol):
+            return True
+    return False
+
+
+
 # -- the loop ------------------------------------------------------------------------------------
 
 
@@ -451,33 +480,18 @@ class ControlLoop:
     # -- stopping ----------------------------------------------------------------------------
 
     def _park(self) -> bool:
-        """Step towards the sleep pose at `park_speed` rad/s on the normal schedule; True when
-        reached. The gripper keeps its position."""
+        """Walk the goal to the sleep pose at `park_speed` rad/s on the normal schedule; True
+        when there. The gripper keeps its position."""
         arm = self.bus.arm
-        step = self.park_speed * self.period
-        t_end = time.perf_counter() + self.park_timeout_s
-        deadline = time.perf_counter()
-        failures = 0
-        while time.perf_counter() < t_end:
-            deadline += self.period
-            wait_until(deadline)
-            try:
-                state = self.bus.read_state()
-                failures = 0
-            except BusError:
-                failures += 1
-                if failures >= self.max_read_failures:
-                    return False
-                continue
-            if state.alert_ids:
-                return False
-            target = np.array([*arm.sleep_pose, state.qpos[6]])
-            delta = np.clip(target - state.qpos, -step, step)
-            if np.all(np.abs(target - state.qpos) < 0.02):
-                return True
-            goal = np.clip(state.qpos + delta, self.safety.lower, self.safety.upper)
-            self.bus.write_goal(goal, state.ticks)
-        return False
+        grip = []
+
+        def target(state):
+            if not grip:
+                grip.append(float(state.qpos[6]))
+            return np.array([*arm.sleep_pose, grip[0]])
+
+        return move_to(self.bus, target, speed=self.park_speed, timeout_s=self.park_timeout_s,
+                       hz=1.0 / self.period)
 
     def _hold(self) -> None:
         """Goal := present, if the bus still answers (otherwise the last goal stays)."""

@@ -24,7 +24,7 @@ import tyro
 
 from hw.arms import ARMS, leader_to_follower
 from hw.bus import DynamixelBus
-from hw.loop import ControlLoop, LoopReport, TickRecord, wait_until
+from hw.loop import ControlLoop, LoopReport, TickRecord, move_to
 
 
 class TeleopPolicy:
@@ -80,34 +80,6 @@ def rate_labels(hz: float, min_hz: float) -> dict:
     return {"achieved_hz": round(float(hz), 3), "rate_ok": int(hz >= min_hz)}
 
 
-def follow_slowly(follower: DynamixelBus, target_fn, speed: float = 0.5, tol: float = 0.15,
-                  timeout_s: float = 10.0, hz: float = 50.0, settle: bool = False) -> bool:
-    """Bring the follower to a (possibly moving) target at `speed` rad/s: the commanded goal
-    walks from the present position to the target (as ALOHA interpolates its resets), so the
-    motion is smooth although a P-controlled joint sags under gravity. True once the goal is on
-    the target and the arm is within `tol` of it (and, with `settle`, at rest)."""
-    period = 1.0 / hz
-    deadline = time.perf_counter()
-    t_end = deadline + timeout_s
-    follower.reset_freshness()
-    goal = None
-    while time.perf_counter() < t_end:
-        deadline += period
-        wait_until(deadline)
-        try:
-            s = follower.read_state()
-            target = np.clip(np.asarray(target_fn(), dtype=np.float64), follower.arm.lower, follower.arm.upper)
-        except Exception:  # noqa: BLE001 - a missed read just waits for the next tick
-            continue
-        goal = s.qpos.copy() if goal is None else goal
-        goal = goal + np.clip(target - goal, -speed * period, speed * period)
-        follower.write_goal(goal, s.ticks)
-        at_rest = not settle or np.all(np.abs(s.qvel) < 0.05)
-        if np.allclose(goal, target) and at_rest and np.all(np.abs(target - s.qpos) < tol):
-            return True
-    return False
-
-
 @dataclasses.dataclass
 class RecordArgs:
     follower_port: str  # follower (ViperX-300s) serial port
@@ -125,6 +97,7 @@ class RecordArgs:
     approach_speed: float = 0.5  # rad/s, follower to the leader's pose before each episode
     sysfs_root: str = "/sys"  # where the USB latency timer is read (tests point it elsewhere)
     watchdog_20ms: int = 10  # servo Bus Watchdog, units of 20 ms
+    max_read_failures: int = 5  # failed/stale reads in a row that stop the episode
     rt_priority: int | None = None  # SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE)
 
 
@@ -147,7 +120,7 @@ def record(args: RecordArgs) -> list[dict]:
         follower.configure()
         teleop = TeleopPolicy(leader, follower.arm)
         loop = ControlLoop(follower, teleop, hz=args.hz, watchdog_20ms=args.watchdog_20ms,
-                           rt_priority=args.rt_priority)
+                           rt_priority=args.rt_priority, max_read_failures=args.max_read_failures)
         report: LoopReport | None = None
         for n in range(args.episodes):
             recorder = EpisodeRecorder()
@@ -155,7 +128,7 @@ def record(args: RecordArgs) -> list[dict]:
             if n == 0:
                 loop.arm()
             print(f"episode {n + 1}/{args.episodes}: moving the follower to the leader ...", flush=True)
-            follow_slowly(follower, lambda: teleop(None), speed=args.approach_speed)
+            move_to(follower, lambda state: teleop(None), speed=args.approach_speed)
             print(f"episode {n + 1}/{args.episodes}: recording {args.seconds:.0f} s", flush=True)
             last = n == args.episodes - 1
             report = loop.run_threaded(duration_s=args.seconds, keep_torque=not last)

@@ -239,27 +239,39 @@ def mode_label(task, labels: dict) -> str:
 def ee_force_x(qpos, effort, model=None) -> np.ndarray:
     """Fₓ of the end-effector wrench proxy in the TCP frame (x = tool axis), per step, N.
 
-    The wrench is sim.wrench.episode_wrench's (world frame, what the tool exerts on the
-    environment, from follower qpos and effort), rotated into the TCP site frame; with the tool
-    pointing down, pressing on an object gives Fₓ > 0. Demonstrations and rollouts both go
-    through this function, so their curves are comparable. qpos/effort: (T, 7) or (N, T, 7)."""
+    The proxy of sim.wrench.episode_wrench (quasi-static W = (Jᵀ)⁺ (τ − g(q)) in the world frame,
+    the wrench the tool exerts on the environment, from follower qpos and effort), rotated into the
+    TCP site frame; with the tool pointing down, pressing on an object gives Fₓ > 0. Same formula
+    as episode_wrench (tests check it) with the joint vector built in numpy: ~10× faster than its
+    per-step jax calls, which matters for thousands of episodes. Demonstrations and rollouts both
+    go through this function, so their curves are comparable. qpos/effort: (T, 7) or (N, T, 7)."""
     import mujoco
 
     from sim import robot as robot_lib
-    from sim.wrench import episode_wrench
 
-    qpos, effort = np.asarray(qpos), np.asarray(effort)
-    if qpos.ndim == 3:
-        return np.stack([ee_force_x(q, e, model) for q, e in zip(qpos, effort, strict=True)])
+    qpos, effort = np.asarray(qpos, np.float64), np.asarray(effort, np.float64)
     m = robot_lib.load_model() if model is None else model
+    if qpos.ndim == 3:
+        return np.stack([ee_force_x(q, e, m) for q, e in zip(qpos, effort, strict=True)])
+    if qpos.shape != effort.shape or qpos.ndim != 2 or qpos.shape[1] != 7:
+        raise ValueError(f"ee_force_x needs qpos and effort of shape (T, 7); got {qpos.shape} "
+                         f"and {effort.shape}")
     rb = robot_lib.Robot.from_model(m)
-    force = episode_wrench(qpos, effort, m)[:, :3]
+    full = np.tile(m.qpos0, (len(qpos), 1))
+    full[:, rb.qpos_adr] = qpos
+    full[:, rb.finger_qpos_adr] = qpos[:, 6:7] * robot_lib.FINGER_PER_RAD
+    cols = rb.arm_dof_adr
     d = mujoco.MjData(m)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     out = np.empty(len(qpos), np.float32)
     for t in range(len(qpos)):
-        d.qpos[:] = np.asarray(rb.full_qpos(m.qpos0, qpos[t].astype(np.float32)))
-        mujoco.mj_kinematics(m, d)
-        out[t] = d.site_xmat[rb.tcp_site].reshape(3, 3)[:, 0] @ force[t]
+        d.qpos[:] = full[t]
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        mujoco.mj_jacSite(m, d, jacp, jacr, rb.tcp_site)
+        jac_t = np.vstack([jacp[:, cols], jacr[:, cols]]).T
+        force = (np.linalg.pinv(jac_t) @ (effort[t, :6] - d.qfrc_bias[cols]))[:3]
+        out[t] = d.site_xmat[rb.tcp_site].reshape(3, 3)[:, 0] @ force
     return out
 
 

@@ -133,6 +133,7 @@ class ArmBus:
         a = ct.PRESENT_POSITION.address
         if address <= a and address + len(data) >= a + 4:
             sv.last_reported_position = p.le_value(data[a - address:a - address + 4], signed=True)
+            sv.reported_history.append(sv.last_reported_position)
 
     def _log_write(self, t, inst, dxl_id, address, data, error) -> None:
         sv = self.servos.get(dxl_id)
@@ -144,6 +145,9 @@ class ArmBus:
             "hex": bytes(data).hex(),
             "error": error,
             "present": None if sv is None else sv.last_reported_position,
+            # the positions of the last few status packets: a host whose request timed out may
+            # act on a reply that left the servo just before the newest one
+            "recent": [] if sv is None else list(sv.reported_history),
             "torque": None if sv is None else sv.torque,
         })
 

@@ -16,6 +16,8 @@ Homing Offset.
 
 from __future__ import annotations
 
+import collections
+
 from hw import control_table as ct
 from hw import protocol as p
 from hw import units
@@ -33,6 +35,7 @@ class EmulatedServo:
         self.regs = bytearray(ct.TABLE_SIZE)
         self.last_comm = None  # host time of the last packet addressed to this servo
         self.last_reported_position = None  # Present Position in the last status it sent
+        self.reported_history: collections.deque = collections.deque(maxlen=4)  # the last few sent
         self.silent_until = 0.0  # after REBOOT the servo does not answer for a while
         self._factory_reset()
 

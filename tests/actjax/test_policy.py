@@ -1,4 +1,5 @@
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -179,10 +180,12 @@ def test_controller_follows_runtime_config(policy):
     assert policy.controller().temporal_ensemble and policy.controller().ensemble_k == 0.01
 
 
-def test_bench_cli_prints_latency_table(capsys):
-    main(["--config", "debug", "--bench", "--cameras", "0", "--runs", "3"])
+def test_bench_cli_prints_latency_table(capsys, tmp_path):
+    main(["--config", "debug", "--bench", "--cameras", "0", "--runs", "3", "--out", str(tmp_path / "b.json")])
     out = capsys.readouterr().out
     assert "median (ms)" in out and "p90 (ms)" in out and "debug" in out
+    (row,) = json.loads((tmp_path / "b.json").read_text())["rows"]
+    assert row["cameras"] == 0 and 0 < row["min_ms"] <= row["median_ms"] <= row["p90_ms"]
     with pytest.raises(SystemExit, match="--bench"):
         main(["--config", "debug"])
 

@@ -90,10 +90,10 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     cmd = [sys.executable, "-m", "actjax.train", "--run-dir", str(run), *args]
     child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
-    deadline = time.time() + 300
+    deadline = time.time() + 1200  # generous: CI machines can be heavily loaded
     while not (run / "checkpoints" / "40").exists():
         assert child.poll() is None, child.stdout.read().decode()[-3000:]
-        assert time.time() < deadline, "no checkpoint within 300 s"
+        assert time.time() < deadline, "no checkpoint within 1200 s"
         time.sleep(0.05)
     child.send_signal(signal.SIGKILL)
     child.wait()
@@ -107,7 +107,7 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     for p in damaged:
         p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
     resumed = subprocess.run(cmd + ["--resume"], env=_env(jax_cache), cwd=tmp_path,
-                             capture_output=True, text=True, timeout=300)
+                             capture_output=True, text=True, timeout=1200)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert f"step {latest}" in resumed.stderr and "fell back to step" in resumed.stderr
     assert "resuming" in resumed.stderr

@@ -55,7 +55,8 @@ def test_deploy_completes_foam_stop_on_emulated_mujoco_arm():
         result = deploy(DeployArgs(checkpoint=RUN, port=emu.ports["follower"], arm="vx300s_sim",
                                    seconds=task.config.episode_seconds, start_pose=tuple(start),
                                    env_state=f"emulator:{emu.control_path}", approach_speed=0.5,
-                                   watchdog_20ms=25, rt_priority=50))
+                                   watchdog_20ms=25, rt_priority=50,
+                                   max_read_failures=50))
         stop.set()
         th.join()
     assert result["reason"] == "completed", result

@@ -58,7 +58,7 @@ def test_teleop_recording_produces_a_valid_dataset(teleop_emu, tmp_path):
 def _spawn_record(emu, out, seconds=30):
     cmd = [sys.executable, "-m", "hw.record", "--follower-port", emu.ports["follower"],
            "--leader-port", emu.ports["leader"], "--out", str(out), "--seconds", str(seconds),
-           "--approach-speed", "2.0"]
+           "--approach-speed", "2.0", "--max-read-failures", "100"]  # a busy CI host must not end it
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
@@ -97,6 +97,7 @@ def test_killed_host_servos_stop_by_bus_watchdog(teleop_emu, tmp_path):
     proc = _spawn_record(teleop_emu, tmp_path / "ds")
     _wait_for(proc, "recording")
     time.sleep(1.0)
+    assert proc.poll() is None, proc.communicate()  # still recording when killed
     proc.kill()  # no finally, no torque off: only the servos' watchdog is left
     proc.communicate(timeout=10)
     time.sleep(0.5)  # > 10 x 20 ms

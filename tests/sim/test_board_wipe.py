@@ -12,9 +12,9 @@ NAME = "board_wipe"
 pytestmark = pytest.mark.slow  # compiles the task's rollout program once per session
 
 
-def test_reset_and_step_are_jitted_with_architecture_shapes(demos):
-    task = demos(NAME)["task"]
-    checks.check_reset_step_shapes(task)
+def test_reset_and_step_are_jitted_with_architecture_shapes(demos, resets):
+    task, states = resets(NAME)
+    checks.check_reset_step_shapes(task, states)
     checks.check_rollout_finite(demos(NAME))  # the rollout scans the jitted step
 
 

@@ -278,3 +278,27 @@ def test_registered_sim_configs_match_the_tasks():
             assert cfg.model.camera_names == () and cfg.variant.value == variant
             sim_eval.check_compatible(cfg, name, TASKS[name])  # no error
             assert sim_eval.infer_task(cfg, None) == name
+
+
+def test_ee_force_x_is_sim_wrench_in_the_tcp_frame():
+    import mujoco
+
+    from sim import robot as robot_lib
+    from sim.wrench import episode_wrench
+
+    rng = np.random.default_rng(0)
+    q = HOME + rng.normal(0, 0.2, (6, 7)).astype(np.float32)
+    q[:, 6] = np.abs(q[:, 6])
+    e = rng.normal(0, 2.0, (6, 7)).astype(np.float32)
+    m = robot_lib.load_model()
+    rb = robot_lib.Robot.from_model(m)
+    w = episode_wrench(q, e, m)
+    d = mujoco.MjData(m)
+    want = []
+    for t in range(len(q)):
+        d.qpos[:] = np.asarray(rb.full_qpos(m.qpos0, q[t]))
+        mujoco.mj_kinematics(m, d)
+        want.append(d.site_xmat[rb.tcp_site].reshape(3, 3)[:, 0] @ w[t, :3])
+    np.testing.assert_allclose(sim_eval.ee_force_x(q, e, m), want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"\(T, 7\)"):
+        sim_eval.ee_force_x(q[:, :6], e[:, :6])
