@@ -179,12 +179,18 @@ class DynamixelBus:
                            f"(error {error & 0x7F}: {self.ph.getRxPacketError(error)})")
 
     def read(self, dxl_id: int, item: ct.Item, retries: int = 5) -> int:
-        fn = {1: self.ph.read1ByteTxRx, 2: self.ph.read2ByteTxRx, 4: self.ph.read4ByteTxRx}[item.size]
+        """Unicast read. `readTxRx` directly (not `read4ByteTxRx`): a late status packet of an
+        earlier request can come back as a 'successful' reply with too few bytes, which the
+        SDK's helpers turn into an IndexError; here it is a failed try, drained and retried."""
+        result = sdk.COMM_RX_TIMEOUT
         for _ in range(retries):
-            value, result, _ = fn(self.port, dxl_id, item.address)
+            data, result, _ = self.ph.readTxRx(self.port, dxl_id, item.address, item.size)
+            if result == sdk.COMM_SUCCESS and len(data) == item.size:
+                return int.from_bytes(bytes(data), "little", signed=item.signed)
             if result == sdk.COMM_SUCCESS:
-                return units.to_signed(value, item.size) if item.signed else value
+                result = sdk.COMM_RX_CORRUPT  # a reply to something else
             time.sleep(0.01)
+            self.port.clearPort()
         raise BusError(f"{self.arm.name}: servo {dxl_id} ({self.arm.servo(dxl_id).name}) does not answer reads: "
                        f"{self._comm(result)}. Check its cable, power and ID.")
 
@@ -197,10 +203,15 @@ class DynamixelBus:
             model, result = None, sdk.COMM_RX_TIMEOUT
             t_end = time.perf_counter() + 1.0  # a servo still booting gets a second to answer
             while time.perf_counter() < t_end:
-                model, result, _ = self.ph.ping(self.port, s.id)
+                try:
+                    model, result, _ = self.ph.ping(self.port, s.id)
+                except IndexError:  # a stray short packet parsed as the ping's reply
+                    self.port.is_using = False
+                    result = sdk.COMM_RX_CORRUPT
                 if result == sdk.COMM_SUCCESS:
                     break
                 time.sleep(0.02)
+                self.port.clearPort()
             if result != sdk.COMM_SUCCESS:
                 missing.append(f"{s.id} ({s.name})")
             elif model != s.model.number:
@@ -301,8 +312,11 @@ class DynamixelBus:
         """Hardware Error Status(70) of every servo that answers (non-zero only)."""
         out = {}
         for dxl_id in self.ids:
-            value, result, _ = self.ph.read1ByteTxRx(self.port, dxl_id, ct.HARDWARE_ERROR_STATUS.address)
-            if result == sdk.COMM_SUCCESS and value:
+            try:
+                value = self.read(dxl_id, ct.HARDWARE_ERROR_STATUS, retries=2)
+            except BusError:
+                continue
+            if value:
                 out[dxl_id] = value
         return out
 
@@ -327,6 +341,9 @@ class DynamixelBus:
                 self.port.is_using = False
                 raise ReadError(f"{self.arm.name}: servo {dxl_id} ({self.arm.servo(dxl_id).name}): "
                                 f"{self._comm(result)}", dxl_id, result)
+            if len(data) != ct.STATE_BLOCK_LEN:  # a stray status packet of another request
+                raise ReadError(f"{self.arm.name}: servo {dxl_id}: reply of {len(data)} bytes, expected "
+                                f"{ct.STATE_BLOCK_LEN} (a late reply to another request)", dxl_id, sdk.COMM_RX_CORRUPT)
             raw[dxl_id] = bytes(data)
             if error:
                 errors[dxl_id] = error

@@ -145,7 +145,10 @@ def main(argv: list[str] | None = None) -> Path:
                            "--train.seed", str(seed), "--train.steps", str(steps)]
                     if args.batch_size:
                         cmd += ["--train.batch-size", str(args.batch_size)]
-                    cmd += ["--overwrite"] if run.exists() else []
+                    if (run / "checkpoints").is_dir():  # interrupted earlier: continue it
+                        cmd += ["--resume"]
+                    elif run.exists():
+                        cmd += ["--overwrite"]
                     _run(cmd, log)
                 res = sim_eval.evaluate_checkpoint(run, task=task, episodes=args.episodes,
                                                    seed=args.eval_seed)

@@ -69,7 +69,7 @@ def cmd_info(path: Annotated[Path, tyro.conf.Positional]) -> None:
     if len(store) > 20:
         console.print(f"... {len(store) - 20} more")
     size = sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
-    console.print(f"size on disk: {size / 1e6:.1f} MB")
+    console.print(f"size: {size / 1e6:.1f} MB of files")
 
 
 def cmd_stats(path: Annotated[Path, tyro.conf.Positional], recompute: bool = False) -> None:

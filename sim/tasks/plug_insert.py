@@ -26,10 +26,12 @@ top) and ends when they rise `attempt_release` above it. Metrics: "success_1" (i
 first attempt), "success" (inserted within <= 2 attempts), "attempts", "inserted".
 
 Scripted operator (`PlugInsertTeleop`): pushes the leaning top from its high side until it looks
-upright (misjudging a 7-10 deg lean as upright with probability 0.2, which then jams and needs a
-second attempt), lifts, comes down on the top and keeps pushing the leader 35-45 mm below it
-until the plug is seen to drop in. Replaying the follower's own trajectory never reaches the
-detent force: the plug stays out.
+upright (with probability 0.2 it misjudges a 7-10 deg lean as upright), lifts, comes down on the
+top, centred over the socket, and keeps pushing the leader 35-45 mm below it until the plug is
+seen to drop in. Pressing a misjudged plug over the socket centre usually rights it before the
+pins engage; a plug that still leans past `upright_tol` when they engage jams, and the operator
+then lifts, corrects the lean and presses again (a second attempt). Replaying the follower's own
+trajectory never reaches the detent force: the plug stays out.
 """
 
 from __future__ import annotations
@@ -185,7 +187,8 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
     side_clearance: float = 0.005  # m between the pads and the leaning plug before the push
     # The operator judges "upright" by eye: usually within ~1 deg, but with probability `p_misjudge`
-    # stops at a visible 7-10 deg lean, presses, feels it jam, lifts and corrects (a second attempt).
+    # stops at a visible 7-10 deg lean (pressing over the socket centre then mostly rights it; if it
+    # jams instead, the operator lifts and corrects: a second attempt).
     p_misjudge: float = 0.2
     residual_good: tuple[float, float] = (0.005, 0.02)  # rad
     residual_bad: tuple[float, float] = (0.12, 0.17)  # rad

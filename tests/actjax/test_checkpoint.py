@@ -90,6 +90,7 @@ def test_truncated_latest_falls_back_to_previous(tmp_path, debug_config):
         checkpoint.load_for_inference(tmp_path / "run")
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's event loop
 def test_damaged_assets_fall_back(tmp_path, debug_config):
     write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10, 20))
     for p in (tmp_path / "run" / "checkpoints" / "20" / "assets").rglob("*"):

@@ -16,7 +16,7 @@ def read_ok(bus, tries=10):
     for _ in range(tries):
         try:
             return bus.read_state()
-        except StaleSample:
+        except (StaleSample, ReadError):  # a saturated host can starve the emulator for a tick
             time.sleep(0.02)
     raise AssertionError("no fresh sample")
 

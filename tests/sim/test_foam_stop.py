@@ -48,11 +48,15 @@ def test_effort_registers_the_contact_at_every_height(demos):
     tool pressing down at rest on every block height, and nothing while hovering above it."""
     d = demos(NAME)
     task, traj, modes = d["task"], d["traj"], d["modes"]
+    z_above = max(task.config.heights) + d["rollout"].teleop.config.approach_clearance  # hover
+    leader_z = np.asarray(task.kinematics.fk(traj["leader_qpos"])[0])[..., 2]
     for i in range(len(modes)):
-        t1 = int(np.argmax(traj["phase"][i] == 1))  # hovering: the descent starts >= 10 ticks later
-        idx = np.r_[t1 + 3:t1 + 9, task.episode_steps - 25:task.episode_steps]
+        t1 = int(np.argmax(leader_z[i] < z_above - 0.002))  # the leader starts to descend
+        idx = np.r_[t1 - 6:t1, task.episode_steps - 25:task.episode_steps]  # hover | rest
         w = episode_wrench(traj["follower_qpos"][i, idx], traj["follower_effort"][i, idx],
                            model=task.mj_model)
         hover, rest = w[:6, 2].mean(), w[6:, 2].mean()
-        assert abs(hover) < 2.5, (i, modes[i], hover)
-        assert rest < -2.5, (i, modes[i], rest, d["metrics"]["force"][i])
+        # measured (120 demos): hover -0.7 +- 0.5 N, rest -4 ... -15 N (true foam force 5-13 N;
+        # joint friction holds part of the load, which the quasi-static proxy cannot see)
+        assert abs(hover) < 3.0, (i, modes[i], hover)
+        assert rest - hover < -2.5, (i, modes[i], hover, rest, d["metrics"]["force"][i])

@@ -123,8 +123,12 @@ def test_servo_law_latency_limit_and_integral():
 def test_importing_sim_sets_the_xla_flag_unless_user_set():
     code = "import os, sim; print(os.environ.get('XLA_FLAGS'))"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "--xla_cpu_use_fusion_emitters=false"
+    gpu = {**env, "JAX_PLATFORMS": "cuda"}  # a CPU-backend flag; left out on GPU machines
+    out = subprocess.run([sys.executable, "-c", code], env=gpu, capture_output=True, text=True)
+    assert out.stdout.strip() == "None"
     env["XLA_FLAGS"] = "--xla_dump_to=/tmp/x"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "--xla_dump_to=/tmp/x"
