@@ -26,6 +26,7 @@ from flax import nnx
 
 from actjax.config import Config, ModelConfig
 from actjax.model import abstract_model, merge_params
+from actjax.model.precision import cast_for_inference
 from actjax.normalize import NormStats
 
 
@@ -164,7 +165,8 @@ class Policy:
             params = nnx.to_pure_dict(params)
         model = merge_params(graphdef, abstract, params)
         self.graphdef, state = nnx.split(model)
-        self.params: nnx.State = jax.device_put(state)
+        # bf16 configs: matmul kernels cast once here, not inside every call (actjax.model.precision)
+        self.params: nnx.State = jax.device_put(cast_for_inference(state, config.model))
         self.chunk_fn = make_chunk_fn(config, self.graphdef, norm_stats)
         self._infer = jax.jit(self.chunk_fn)
         self.compile_s: float | None = None

@@ -200,12 +200,13 @@ def fmt_case(c) -> str:
 
 
 def _cells(r) -> list[str]:
-    a, l, b = r["actjax"], r.get("lerobot"), r.get("baseline")
+    a, ref, b = r["actjax"], r.get("lerobot"), r.get("baseline")
     cells = [str(r["threads"]), fmt_case(r), f"{a['median_ms']:.2f}", f"{a['p90_ms']:.2f}", f"{a['max_ms']:.2f}",
              f"{a['cpu_median_ms']:.1f}", f"{a['compile_s']:.1f}", f"{a['load']['foreign_cores']:.2f}"]
-    if l:
-        cells += [f"{l['median_ms']:.2f}", f"{l['p90_ms']:.2f}", f"{l['max_ms']:.2f}", f"{l['cpu_median_ms']:.1f}",
-                  f"{l['load']['foreign_cores']:.2f}", f"{r['ratio']:.3f}", f"{a['cpu_median_ms'] / l['cpu_median_ms']:.3f}"]
+    if ref:
+        cells += [f"{ref['median_ms']:.2f}", f"{ref['p90_ms']:.2f}", f"{ref['max_ms']:.2f}",
+                  f"{ref['cpu_median_ms']:.1f}", f"{ref['load']['foreign_cores']:.2f}", f"{r['ratio']:.3f}",
+                  f"{a['cpu_median_ms'] / ref['cpu_median_ms']:.3f}"]
     else:
         cells += ["-"] * 7
     if b:
@@ -226,7 +227,8 @@ def render_table(rows, console):
     for col in cols:
         t.add_column(col, justify="right")
     for r in rows:
-        t.add_row(*_cells(r)[: len(cols)])
+        cells = _cells(r)[: len(cols)]
+        t.add_row(*(cells + ["-"] * (len(cols) - len(cells))))
     console.print(t)
 
 
@@ -258,6 +260,8 @@ def markdown(report) -> str:
         cells = _cells(r)[: len(cols)]
         if r.get("lerobot"):
             cells[13] = f"**{cells[13]}**"
+        if len(cells) < len(cols):
+            cells += ["-"] * (len(cols) - len(cells))
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Load average (1/5/15 min) at start / end: {m['loadavg_start']} / {m['loadavg_end']}. "
               f"Raw per-call times: `{m['json']}`.", MD_END]
@@ -315,7 +319,7 @@ def orchestrate(args) -> int:
     ref = [args.reference_python, str(HERE / "reference_lerobot.py"), "latency"] if args.reference_python else None
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("cases", total=len(cases))
-        for i, case in enumerate(cases):
+        for case in cases:
             core = least_busy_core()
             env, prefix = case_env_and_prefix(case["threads"], core, args.xla_flags)
             wargs = common_worker_args(args, case)
@@ -325,7 +329,7 @@ def orchestrate(args) -> int:
                 a_cmd += ["--compilation-cache", args.compilation_cache]
             a = run_worker(a_cmd, env, args.timeout)
             row = dict(case, core=core, actjax=a)
-            if args.baseline:
+            if case["threads"] in args.baseline_threads:
                 # the unoptimised path in the same run: float32, no extra XLA flags
                 progress.update(task, description=f"{case['threads']} thr, {fmt_case(case)}: actjax f32 baseline")
                 b_env, _ = case_env_and_prefix(case["threads"], core, "")
@@ -336,11 +340,11 @@ def orchestrate(args) -> int:
                 progress.update(task, description=f"{case['threads']} thr, {fmt_case(case)}: LeRobot")
                 ref_env, _ = case_env_and_prefix(case["threads"], core, "")
                 l_cmd = prefix + ref + wargs + ["--env-state-dim", str(ENV_STATE_DIM)]
-                l = run_worker(l_cmd, ref_env, args.timeout)
-                l["compile_s"] = l["build_s"] + l["first_call_s"]
-                row["lerobot"] = l
-                row["ratio"] = a["median_ms"] / l["median_ms"]
-                v = l["versions"]
+                ref_res = run_worker(l_cmd, ref_env, args.timeout)
+                ref_res["compile_s"] = ref_res["build_s"] + ref_res["first_call_s"]
+                row["lerobot"] = ref_res
+                row["ratio"] = a["median_ms"] / ref_res["median_ms"]
+                v = ref_res["versions"]
                 meta["lerobot_versions"] = f"LeRobot {v['lerobot']} on torch {v['torch']} (Python {v['python']})"
             rows.append(row)
             console.log(
@@ -350,17 +354,22 @@ def orchestrate(args) -> int:
                 + (f" / {row['lerobot']['load']['foreign_cores']:.2f})" if ref else ")")
             )
             progress.advance(task)
-    meta["finished_utc"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+            # written after every case, so an interrupted run still leaves its finished cases
+            save_report(args, meta, rows, final=False)
+    save_report(args, meta, rows, final=True)
+    render_table(rows, console)
+    console.print(f"wrote {args.json}" + (f" and updated {args.results_md}" if args.results_md else ""))
+    return 0
+
+
+def save_report(args, meta: dict, rows: list, final: bool) -> None:
+    meta["finished_utc"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) + ("" if final else " (partial)")
     meta["loadavg_end"] = " ".join(open("/proc/loadavg").read().split()[:3])
     report = {"meta": meta, "rows": rows}
-    render_table(rows, console)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
-    console.print(f"wrote {args.json}")
     if args.results_md:
         write_results_md(Path(args.results_md), markdown(report))
-        console.print(f"updated {args.results_md}")
-    return 0
 
 
 def parse_args(argv=None):
@@ -377,8 +386,9 @@ def parse_args(argv=None):
     p.add_argument("--min-time", type=float, default=1.0, help="least seconds of timed calls per case")
     p.add_argument("--compute-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for the actjax workers")
-    p.add_argument("--baseline", action="store_true",
-                   help="also time actjax in float32 without extra XLA flags (before/after in one run)")
+    p.add_argument("--baseline-threads", type=int, nargs="*", default=[],
+                   help="thread counts at which actjax is also timed in float32 without extra XLA flags "
+                        "(before/after in the same run)")
     p.add_argument("--compilation-cache", default=None, help="persistent JAX compilation cache folder")
     p.add_argument("--json", default=str(HERE / "latency_cpu.json"))
     p.add_argument("--results-md", default=str(HERE / "RESULTS.md"),

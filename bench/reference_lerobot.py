@@ -208,8 +208,8 @@ def make_batch(args, batch_size: int, device: str, with_action: bool):
 
 
 def versions() -> dict[str, str]:
-    import torch
     import lerobot
+    import torch
 
     return {
         "python": sys.version.split()[0],

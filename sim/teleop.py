@@ -17,12 +17,14 @@ implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...)
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from sim.tasks.base import ContactTask
+if TYPE_CHECKING:  # annotations only: importing sim.tasks here would be circular (the task
+    from sim.tasks.base import ContactTask  # modules define their scripts on this module)
 
 WINDOW = 10  # control ticks (200 ms) over which the operator judges the follower's speed
 

@@ -20,6 +20,7 @@ from flax import nnx
 from actjax.config import ModelConfig
 from actjax.model import init
 from actjax.model.posemb import sine_table_1d, sine_table_2d
+from actjax.model.precision import backbone_dtype, backbone_matmul_dtype
 from actjax.model.resnet import ResNet18
 from actjax.model.transformer import Decoder, Encoder, Keys, linear
 
@@ -39,7 +40,9 @@ class ACT(nnx.Module):
 
         # Vision: one ResNet18 shared by all cameras, then a 1x1 projection to the hidden width.
         if c.camera_names:
-            self.backbone = ResNet18(c.backbone_norm, dtype, rngs=rngs)
+            self.backbone = ResNet18(
+                c.backbone_norm, backbone_dtype(dtype), rngs=rngs, matmul_dtype=backbone_matmul_dtype(dtype)
+            )
             self.encoder_img_feat_input_proj = linear(ResNet18.out_channels, d, dtype, rngs)
         else:
             self.backbone = None

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from actjax.model import init
+from actjax.model.precision import on_cpu, uses_matmul_conv
 
 BN_EPS = 1e-5  # torchvision FrozenBatchNorm2d
 
@@ -54,8 +55,49 @@ def _conv(cin, cout, k, stride, pad, dtype, rngs):
     )
 
 
+def conv_as_matmuls(x, kernel, stride: int, pad: int, dtype):
+    """A torch-padded conv as kh*kw shifted matmuls in `dtype`, accumulated in float32.
+
+    Same result as `nnx.Conv` (up to rounding); on XLA:CPU a bf16 matmul runs on the fast
+    library path while a bf16 convolution is upcast to f32 (actjax.model.precision).
+    """
+    kh, kw, cin, cout = kernel.shape
+    n, h, w, _ = x.shape
+    ho = (h + 2 * pad - kh) // stride + 1
+    wo = (w + 2 * pad - kw) // stride + 1
+    xp = jnp.pad(x.astype(dtype), ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    kernel = kernel.astype(dtype)
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            tap = jax.lax.slice(
+                xp, (0, i, j, 0), (n, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, cin),
+                (1, stride, stride, 1),
+            )
+            y = jnp.dot(tap.reshape(-1, cin), kernel[i, j], preferred_element_type=jnp.float32)
+            out = y if out is None else out + y
+    return out.reshape(n, ho, wo, cout)
+
+
+def max_pool_3x3_s2(x):
+    """MaxPool2d(3, stride 2, padding 1) as the max of 9 strided slices of the -inf-padded input.
+
+    Exactly `nnx.max_pool`'s result; XLA:CPU's reduce_window took ~5% of a camera's
+    inference time, the fused elementwise maxima a fraction of that.
+    """
+    n, h, w, c = x.shape
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    out = None
+    for i in range(3):
+        for j in range(3):
+            tap = jax.lax.slice(xp, (0, i, j, 0), (n, i + 2 * (ho - 1) + 1, j + 2 * (wo - 1) + 1, c), (1, 2, 2, 1))
+            out = tap if out is None else jnp.maximum(out, tap)
+    return out
+
+
 class BasicBlock(nnx.Module):
-    def __init__(self, cin: int, cout: int, stride: int, norm: str, dtype, rngs: nnx.Rngs):
+    def __init__(self, cin: int, cout: int, stride: int, norm: str, dtype, rngs: nnx.Rngs, matmul_dtype=None):
         self.conv1 = _conv(cin, cout, 3, stride, 1, dtype, rngs)
         self.bn1 = _norm(norm, cout, rngs)
         self.conv2 = _conv(cout, cout, 3, 1, 1, dtype, rngs)
@@ -64,13 +106,21 @@ class BasicBlock(nnx.Module):
             self.downsample = nnx.List([_conv(cin, cout, 1, stride, 0, dtype, rngs), _norm(norm, cout, rngs)])
         else:
             self.downsample = None
+        self.stride = stride
+        # None: every conv through nnx.Conv; else wide convs as `matmul_dtype` matmuls.
+        self.matmul_dtype = matmul_dtype
+
+    def _conv(self, conv: nnx.Conv, x, stride: int, pad: int):
+        if self.matmul_dtype is not None and uses_matmul_conv(conv.kernel.shape[-2]):
+            return conv_as_matmuls(x, conv.kernel[...], stride, pad, self.matmul_dtype).astype(x.dtype)
+        return conv(x)
 
     def __call__(self, x):
-        y = jax.nn.relu(self.bn1(self.conv1(x)))
-        y = self.bn2(self.conv2(y))
+        y = jax.nn.relu(self.bn1(self._conv(self.conv1, x, self.stride, 1)))
+        y = self.bn2(self._conv(self.conv2, y, 1, 1))
         if self.downsample is not None:
             conv, bn = self.downsample
-            x = bn(conv(x))
+            x = bn(self._conv(conv, x, self.stride, 0))
         return jax.nn.relu(y + x)
 
 
@@ -79,14 +129,17 @@ class ResNet18(nnx.Module):
 
     out_channels = 512
 
-    def __init__(self, norm: str = "frozen_bn", dtype=jnp.float32, *, rngs: nnx.Rngs):
+    def __init__(self, norm: str = "frozen_bn", dtype=jnp.float32, *, rngs: nnx.Rngs, matmul_dtype=None):
         self.conv1 = _conv(3, 64, 7, 2, 3, dtype, rngs)
         self.bn1 = _norm(norm, 64, rngs)
         widths = (64, 128, 256, 512)
         cin = 64
         for i, w in enumerate(widths):
             stride = 1 if i == 0 else 2
-            blocks = nnx.List([BasicBlock(cin, w, stride, norm, dtype, rngs), BasicBlock(w, w, 1, norm, dtype, rngs)])
+            blocks = nnx.List([
+                BasicBlock(cin, w, stride, norm, dtype, rngs, matmul_dtype),
+                BasicBlock(w, w, 1, norm, dtype, rngs, matmul_dtype),
+            ])
             setattr(self, f"layer{i + 1}", blocks)
             cin = w
         self.dtype = dtype
@@ -94,7 +147,10 @@ class ResNet18(nnx.Module):
     def __call__(self, x):
         x = jax.nn.relu(self.bn1(self.conv1(x.astype(self.dtype))))
         # torch MaxPool2d(3, 2, padding=1) pads with -inf.
-        x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        if on_cpu():
+            x = max_pool_3x3_s2(x)
+        else:
+            x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for name in ("layer1", "layer2", "layer3", "layer4"):
             for block in getattr(self, name):
                 x = block(x)

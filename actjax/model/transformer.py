@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from actjax.model import init
+from actjax.model.precision import dot_output_dtype
 
 
 class Keys:
@@ -46,7 +47,7 @@ def linear(din: int, dout: int, dtype, rngs: nnx.Rngs, *, xavier: bool = False, 
     bias_init = init.zeros if zero_bias else init.torch_bias(din)
     return nnx.Linear(
         din, dout, dtype=dtype, param_dtype=jnp.float32, kernel_init=kernel_init,
-        bias_init=bias_init, rngs=rngs,
+        bias_init=bias_init, rngs=rngs, preferred_element_type=dot_output_dtype(dtype),
     )
 
 
@@ -72,14 +73,17 @@ class MultiHeadAttention(nnx.Module):
         def heads(x):
             return x.reshape(b, x.shape[1], h, d // h)
 
-        q, k, v = heads(self.q_proj(q)), heads(self.k_proj(k)), heads(self.v_proj(v))
+        # both attention products in the compute dtype (f32 accumulation); projections may
+        # return f32 on CPU (see actjax.model.precision)
+        cd = self.q_proj.dtype or jnp.float32
+        q, k, v = (heads(p(x)).astype(cd) for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
         logits = logits / math.sqrt(d // h)
         if mask is not None:
             logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
         probs = jax.nn.softmax(logits, axis=-1)
-        probs = dropout(probs, self.dropout_rate, keys).astype(v.dtype)
-        out = jnp.einsum("bhqk,bkhd->bqhd", probs, v).reshape(b, lq, d)
+        probs = dropout(probs, self.dropout_rate, keys).astype(cd)
+        out = jnp.einsum("bhqk,bkhd->bqhd", probs, v, preferred_element_type=dot_output_dtype(cd)).reshape(b, lq, d)
         return self.out_proj(out)
 
 

@@ -41,6 +41,7 @@ class BottlePressConfig(base.TaskConfig):
     stiff_max_compression: float = 0.010  # m
     collapse_depth: float = 0.025  # m, soft-mode target
     retreat_height: float = 0.03  # m above the cap top at the end (stiff)
+    touch_force: float = 1.0  # N: the stiff bottle must have been pressed (no credit for never touching it)
 
 
 def cap_force(cfg: BottlePressConfig, compression, soft):
@@ -98,6 +99,7 @@ class BottlePress(base.ContactTask):
         within = info["max_force"] <= cfg.max_force
         retreated = self.tcp_pos(data)[2] >= cfg.top + cfg.retreat_height
         ok_stiff = within & (info["max_compression"] < cfg.stiff_max_compression) & retreated
+        ok_stiff = ok_stiff & (info["max_force"] >= cfg.touch_force)  # it was pressed at all
         ok_soft = within & (info["max_compression"] >= cfg.collapse_depth)
         return {"success": jnp.where(soft, ok_soft, ok_stiff), "force": info["force"],
                 "max_force": info["max_force"], "compression": self.compression(data),
