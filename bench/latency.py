@@ -7,6 +7,10 @@ subprocess (so thread flags take effect before JAX / torch start) and the cases 
 actjax case, LeRobot case, next actjax case, ... Both sides use random weights.
 
     python bench/latency.py --reference-python /work/venvs/lerobot/bin/python
+    # actjax's fast CPU settings, with the float32 default path timed beside them:
+    python bench/latency.py --reference-python /work/venvs/lerobot/bin/python \
+        --compute-dtype bfloat16 --xla-flags=--xla_cpu_experimental_onednn_fusion_type=dot \
+        --baseline-threads 1 2
 
 Each case reports compile time (actjax: jit lower + compile; LeRobot: model build and the first
 call), then median / p90 / max over >= --runs calls after warm-up, the ratio actjax/LeRobot of the

@@ -103,6 +103,8 @@ def deploy(args: DeployArgs) -> dict:
               "safety": report.safety, "hardware_errors": report.hardware_errors,
               "parked": report.parked, "torque_off_failed": report.torque_off_failed,
               "warmup_s": warm_s, "warmup_done_t": warm_done, "start_reached": reached,
+              # perf_counter (CLOCK_MONOTONIC) of the policy's first and last tick, before the park
+              "policy_t": [loop.stats.starts[0], loop.stats.starts[-1]] if loop.stats.starts else None,
               "config": cfg.name}
     if args.out_json:
         args.out_json.write_text(json.dumps(result, indent=2))
