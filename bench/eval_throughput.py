@@ -18,14 +18,13 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import sim  # noqa: E402,F401  (XLA flag before jax initialises)
-
 import jax  # noqa: E402
+
+import sim  # noqa: E402,F401  (XLA flag before jax initialises)
 
 
 def loadavg() -> str:

@@ -20,12 +20,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
-import sim  # noqa: F401  (sets the MJX CPU XLA flag before jax initialises)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import sim  # noqa: F401  (sets the MJX CPU XLA flag before jax initialises)
 from sim.report import Rollouts, write_report
 
 # Root seeds of recorded demonstrations stay below this; evaluation roots start at it.

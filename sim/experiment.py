@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> Path:
     if bad:
         raise SystemExit(f"unknown variant(s) {bad}; choose from {VARIANTS}")
     if not 0 <= args.record_seed < sim_eval.RECORD_SEED_LIMIT:
-        raise SystemExit(f"--record-seed must be in [0, 2**20): evaluation seeds start at 2**20")
+        raise SystemExit("--record-seed must be in [0, 2**20): evaluation seeds start at 2**20")
     out = Path(args.out or f"results/{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     log: list[dict] = []

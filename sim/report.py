@@ -414,8 +414,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m sim.report", description=main.__doc__)
     p.add_argument("rollouts", nargs="+", type=Path)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--demos", type=Path, default=None,
+                   help="Foam Stop dataset whose demonstrations the Fₓ figure compares against")
     args = p.parse_args(argv)
-    write_report([Rollouts.load(f) for f in args.rollouts], args.out)
+    demo_fx = None
+    if args.demos is not None:
+        from sim.eval import demo_force_x  # needs mujoco; the rest of the report does not
+
+        demo_fx = demo_force_x(args.demos)
+    write_report([Rollouts.load(f) for f in args.rollouts], args.out, demo_fx=demo_fx)
 
 
 if __name__ == "__main__":

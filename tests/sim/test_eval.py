@@ -11,13 +11,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import sim  # noqa: F401  (XLA flag before jax initialises)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import sim  # noqa: F401  (XLA flag before jax initialises)
 from sim import eval as sim_eval
 from sim.tasks import TASKS
 from sim.tasks import make as make_task
