@@ -317,7 +317,7 @@ def orchestrate(args) -> int:
         "min_time": args.min_time,
         "compute_dtype": args.compute_dtype,
         "extra_xla_flags": args.xla_flags,
-        "json": str(Path(args.json).relative_to(REPO)) if Path(args.json).resolve().is_relative_to(REPO) else args.json,
+        "json": str(Path(args.json).resolve().relative_to(REPO)) if Path(args.json).resolve().is_relative_to(REPO) else args.json,
     }
     me = [sys.executable, str(Path(__file__).resolve())]
     ref = [args.reference_python, str(HERE / "reference_lerobot.py"), "latency"] if args.reference_python else None
