@@ -2,8 +2,9 @@
 (foam_stop scene) through the real dynamixel-sdk, the emulator's object pose standing in for a
 perception module, and the task's own success metric judging the result.
 
-Needs a trained foam_stop run: $ACTJAX_E2E_RUN (optionally $ACTJAX_E2E_STEP), or the newest
-runs/foam_stop_* folder (its best-validation step). Success is the task's own: at the end of the
+Needs a trained foam_stop run named by $ACTJAX_E2E_RUN (optionally $ACTJAX_E2E_STEP). It does not
+pick up runs/ by itself: a policy that succeeds in 78 % of simulated episodes (the quick start's) fails
+some single episodes, and the README's test command must not depend on what a user trained. Success is the task's own: at the end of the
 policy's 6 s episode the TCP rests on the foam with the force in band and never pushed through.
 """
 
@@ -18,17 +19,15 @@ pytest.importorskip("sim.tasks")
 
 
 def _find_run() -> Path | None:
-    if os.environ.get("ACTJAX_E2E_RUN"):
-        return Path(os.environ["ACTJAX_E2E_RUN"])
-    runs = sorted(Path("runs").glob("foam_stop_*/checkpoints"), key=lambda p: p.stat().st_mtime)
-    return runs[-1].parent if runs else None
+    run = os.environ.get("ACTJAX_E2E_RUN")
+    return Path(run) if run else None
 
 
 RUN = _find_run()
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(RUN is None, reason="no trained foam_stop run (set ACTJAX_E2E_RUN or train one into runs/)")
+@pytest.mark.skipif(RUN is None, reason="set ACTJAX_E2E_RUN to a trained foam_stop run folder")
 def test_deploy_completes_foam_stop_on_emulated_mujoco_arm():
     import numpy as np
 
