@@ -5,20 +5,12 @@ import time
 import dynamixel_sdk as sdk
 import numpy as np
 import pytest
+from bus_reads import read_ok
 
 from hw import control_table as ct
 from hw import units
 from hw.arms import VX300S_FOLLOWER
 from hw.bus import DynamixelBus, LatencyTimerError, ReadError, StaleSample, check_latency_timer
-
-
-def read_ok(bus, tries=10):
-    for _ in range(tries):
-        try:
-            return bus.read_state()
-        except (StaleSample, ReadError):  # a saturated host can starve the emulator for a tick
-            time.sleep(0.02)
-    raise AssertionError("no fresh sample")
 
 
 def test_round_trip_in_physical_units(emu, bus):
