@@ -130,6 +130,8 @@ def main() -> None:
 
     console = Console()
     console.print(f"[bold]{machine()}[/bold], jax {jax.__version__}, load {loadavg()}")
+    table = Table("config", "batch", "dtype", "compile s", "steps/s", "samples/s", "load",
+                  title="actjax training throughput")
     rows = []
     for name in args.configs:
         for batch in args.batch_sizes:
@@ -137,15 +139,18 @@ def main() -> None:
                 cpu = jax.devices()[0].platform == "cpu"
                 steps = args.steps or (50 if name == "debug" or not cpu else 5)
                 console.print(f"{name} batch {batch} {dtype}: compiling + {steps} steps ...")
-                rows.append(bench_one(name, batch, dtype, steps, args.warmup if name == "debug" or not cpu else 1))
-    table = Table("config", "batch", "dtype", "compile s", "steps/s", "samples/s", "load",
-                  title="actjax training throughput")
-    for r in rows:
-        table.add_row(r["config"], str(r["batch"]), r["dtype"], f"{r['compile_s']:.1f}",
-                      f"{r['steps_per_s']:.3g}", f"{r['samples_per_s']:.3g}", r["load"])
+                r = bench_one(name, batch, dtype, steps, args.warmup if name == "debug" or not cpu else 1)
+                rows.append(r)
+                table.add_row(r["config"], str(r["batch"]), r["dtype"], f"{r['compile_s']:.1f}",
+                              f"{r['steps_per_s']:.3g}", f"{r['samples_per_s']:.3g}", r["load"])
+                # Each row as soon as it is measured: a long sweep cut off by a time limit keeps
+                # what it finished.
+                console.print(f"  compile {r['compile_s']:.1f} s, {r['steps_per_s']:.3g} steps/s, "
+                              f"{r['samples_per_s']:.3g} samples/s")
+                if args.append_results:
+                    append_results([r], args.note)
     console.print(table)
     if args.append_results:
-        append_results(rows, args.note)
         console.print(f"appended {len(rows)} rows to {RESULTS}")
 
 

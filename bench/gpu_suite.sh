@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Every GPU figure in bench/RESULTS.md, as parts to combine into device calls of ≤ 10 minutes.
+#
+#   bash bench/gpu_suite.sh latency lerobot           # chunk latency fp32/bf16; LeRobot train step
+#   bash bench/gpu_suite.sh train:16 eval mjx:foam_stop,bottle_press
+#   bash bench/gpu_suite.sh train:8 mjx:board_wipe,plug_insert
+#
+# Parts (H100 timings from 2026-12-13 in brackets, compile included):
+#   latency         batch-1 chunk latency, 0/1/3 cameras, fp32 and bf16 [~100 s]
+#   train:B[,B..]   actjax train step, paper config, fp32 + bf16 at each batch [~70-145 s a case:
+#                   XLA's GPU conv autotuning dominates the compile]
+#   lerobot         LeRobot's train step, batch 8/16, fp32/bf16 autocast [~80 s]
+#   eval            whole sim.eval program, N = 1024, 4096
+#   mjx:T[,T..]     MJX control-step throughput per task at batch 1, 64, 1024
+# Needs two git-ignored wheel folders in the repo root, carried to the device machine:
+#   .wheels      mujoco, mujoco-mjx, tyro (../shared/device/fetch-wheels.sh makes it)
+#   .wheels_ref  lerobot 0.6.1 and the few packages its ACT import needs (bench/reference_lerobot.py)
+# Every step has its own time limit, so one that hangs costs only its share; logs and JSON go to
+# $OUT (the device tool brings that folder back, at most 8 files), or bench/results/gpu elsewhere.
+set -u -o pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-bench/results/gpu}
+mkdir -p "$OUT"
+[ $# -gt 0 ] || { sed -n 2,20p "$0"; exit 2; }
+
+python3 -m pip install -q --no-index --no-deps --find-links .wheels .wheels/*.whl \
+  && python3 -m pip install -q --no-deps --no-build-isolation -e . || exit 1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+
+step() {  # step SECONDS LOGNAME CMD...: run one benchmark under its own limit, log it, never abort
+  local limit=$1 log=$2; shift 2
+  echo "== $(date -u +%T) $* (limit ${limit}s)" | tee -a "$OUT/$log"
+  timeout "$limit" "$@" 2>&1 | tee -a "$OUT/$log"
+  echo "== rc=$? after ${SECONDS}s total" | tee -a "$OUT/$log"
+}
+
+for part in "$@"; do
+  case $part in
+  latency)
+    for dt in float32 bfloat16; do
+      step 80 chunk_latency.log python3 -m actjax.policy --config aloha_solo_act_o_tau --bench \
+        --compute-dtype "$dt" --out "$OUT/chunk_latency_$dt.json"
+    done ;;
+  train:*)
+    step 300 train_throughput.log python3 bench/train_throughput.py --configs aloha_solo_act_o_tau \
+      --batch-sizes $(echo "${part#train:}" | tr , " ") --dtypes float32 bfloat16 --steps 20 --append-results
+    cp bench/RESULTS.md "$OUT/RESULTS_after_train.md" ;;
+  lerobot)
+    mkdir -p /tmp/site
+    python3 -m pip install -q --no-deps --no-index --target /tmp/site \
+      $(ls .wheels_ref/*.whl | grep -v torchvision)  # the image's torch 2.11 has its torchvision
+    for b in 8 16; do
+      for d in fp32 bf16; do
+        PYTHONPATH=/tmp/site step 45 lerobot_train.log python3 bench/reference_lerobot.py train \
+          --device cuda --batch $b --dtype $d --cameras 3 --height 480 --width 640 --steps 20 \
+          --warmup 3  # prints its result as the last JSON line of the log
+      done
+    done ;;
+  eval)
+    step 120 eval_throughput.log python3 bench/eval_throughput.py --batches 1024 4096 ;;
+  mjx:*)
+    for task in $(echo "${part#mjx:}" | tr , ' '); do
+      step 115 mjx_throughput.log python3 bench/mjx_throughput.py --tasks "$task" \
+        --batches 1 64 1024 --out "$OUT/mjx_throughput.jsonl"
+    done ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS)"; exit 2 ;;
+  esac
+done
