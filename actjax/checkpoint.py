@@ -13,7 +13,9 @@ damaged later (truncated copy, full disk) is skipped with a warning in favour of
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -46,6 +48,31 @@ def make_manager(run_dir: str | Path, keep: int = 3, *, read_only: bool = False)
         ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
                                       keep_checkpoints_without_metrics=False),
     ])
+    with _quiet_read_only_notices():
+        return _manager(run_dir, policy, read_only)
+
+
+@contextlib.contextmanager
+def _quiet_read_only_notices():
+    """Drop orbax's "read_only=True, setting ..." / "directory is read only" warnings.
+
+    They restate the options a reader asked for, and printed on every `sim.eval` / `Policy` load
+    they read like a problem. Other orbax warnings pass through.
+    """
+    def keep(record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        return not (msg.startswith("CheckpointManagerOptions.read_only=True")
+                    or msg.startswith("Given directory is read only"))
+
+    logger = logging.getLogger("absl")
+    logger.addFilter(keep)
+    try:
+        yield
+    finally:
+        logger.removeFilter(keep)
+
+
+def _manager(run_dir, policy, read_only: bool) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(
         preservation_policy=policy,
         # Synchronous saves: a step is complete on disk before training moves on, so best.json
