@@ -43,8 +43,9 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
-    # Clip float round-off only; the exact interval is inside [0, 1].
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # Clip float round-off only: the exact interval is inside [0, 1] and contains p (at 0/n and
+    # n/n it ends exactly at p, which round-off would otherwise move to the wrong side).
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 @dataclass

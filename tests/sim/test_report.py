@@ -24,6 +24,13 @@ def test_wilson_known_values():
     assert lo == 0.0 and 0.15 < hi < 0.18  # 0.161
     lo, hi = wilson_interval(20, 20)
     assert hi == 1.0 and 0.82 < lo < 0.85
+    # the interval holds the observed rate at every n, also where round-off put 10/10's upper end
+    # at 0.99999 (matplotlib then refuses the negative error bar of the success chart)
+    for n in range(1, 201):
+        for k in (0, n // 3, n):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n)
+    assert wilson_interval(10, 10)[1] == 1.0
     # 50/100 is symmetric around one half
     lo, hi = wilson_interval(50, 100)
     assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.4038, abs=1e-4)
