@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -537,25 +538,26 @@ class ControlLoop:
 
     def run_threaded(self, duration_s: float | None = None, max_ticks: int | None = None,
                      keep_torque: bool = False) -> LoopReport:
-        """The loop on its own thread; this (main) thread turns Ctrl-C into a clean stop, so a
+        """The loop on its own thread; Ctrl-C becomes a clean stop request, so a
         KeyboardInterrupt never lands inside an SDK transaction."""
         box: dict = {}
-        done = threading.Event()
 
         def target():
-            try:
-                box["r"] = self.run(duration_s, max_ticks, keep_torque)
-            finally:
-                done.set()
+            box["r"] = self.run(duration_s, max_ticks, keep_torque)
 
         thread = threading.Thread(target=target, name="control-50hz")
-        thread.start()
-        # wait on an Event, not Thread.join: a KeyboardInterrupt inside join() can leave the
-        # thread looking finished while it still runs (CPython gh-90882)
-        while not done.is_set():
-            try:
-                done.wait(0.1)
-            except KeyboardInterrupt:
-                self.request_stop("interrupted", "Ctrl-C")
-        thread.join()
+        # A SIGINT handler that only requests the stop, instead of a KeyboardInterrupt raised
+        # wherever the main thread happens to be: raised inside Event.wait it can leave the
+        # event's lock held, and the loop thread then hangs setting it (seen on a busy CI host).
+        in_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, self._sigint_stops) if in_main else None
+        try:
+            thread.start()
+            thread.join()
+        finally:
+            if in_main:
+                signal.signal(signal.SIGINT, previous)
         return box["r"]
+
+    def _sigint_stops(self, signum, frame) -> None:
+        self.request_stop("interrupted", "Ctrl-C")
