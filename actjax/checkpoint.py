@@ -48,8 +48,17 @@ def make_manager(run_dir: str | Path, keep: int = 3, *, read_only: bool = False)
         ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
                                       keep_checkpoints_without_metrics=False),
     ])
+    # the options warn about read_only on construction, the manager on opening the directory
     with _quiet_read_only_notices():
-        return _manager(run_dir, policy, read_only)
+        options = ocp.CheckpointManagerOptions(
+            preservation_policy=policy,
+            # Synchronous saves: a step is complete on disk before training moves on, so
+            # best.json never names a step that a kill could lose.
+            enable_async_checkpointing=False,
+            create=not read_only,
+            read_only=read_only,
+        )
+        return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
 
 
 @contextlib.contextmanager
@@ -70,18 +79,6 @@ def _quiet_read_only_notices():
         yield
     finally:
         logger.removeFilter(keep)
-
-
-def _manager(run_dir, policy, read_only: bool) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        preservation_policy=policy,
-        # Synchronous saves: a step is complete on disk before training moves on, so best.json
-        # never names a step that a kill could lose.
-        enable_async_checkpointing=False,
-        create=not read_only,
-        read_only=read_only,
-    )
-    return ocp.CheckpointManager(checkpoint_dir(run_dir), options=options, item_names=ITEMS)
 
 
 def flatten_opt_state(opt_state) -> dict[str, Any]:

@@ -547,16 +547,17 @@ class ControlLoop:
 
         thread = threading.Thread(target=target, name="control-50hz")
         # A SIGINT handler that only requests the stop, instead of a KeyboardInterrupt raised
-        # wherever the main thread happens to be: raised inside Event.wait it can leave the
-        # event's lock held, and the loop thread then hangs setting it (seen on a busy CI host).
+        # wherever the main thread happens to be: raised between a lock's acquire and the `with`
+        # block that releases it (CPython bpo-29988) it can leave an Event's lock held, and the
+        # loop thread then hangs setting it. A CI run hung once in the Ctrl-C test before this.
         in_main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, self._sigint_stops) if in_main else None
         try:
             thread.start()
             thread.join()
         finally:
-            if in_main:
-                signal.signal(signal.SIGINT, previous)
+            if in_main:  # None: the old handler was not set from Python; give back the default
+                signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
         return box["r"]
 
     def _sigint_stops(self, signum, frame) -> None:

@@ -21,26 +21,3 @@ def _has_gpu() -> bool:
 
 if "XLA_FLAGS" not in os.environ and not _has_gpu():
     os.environ["XLA_FLAGS"] = _XLA_FLAG
-
-
-def _import_mjx_quietly() -> None:
-    """Import mujoco.mjx once without its two "Failed to import warp" lines on stdout.
-
-    mujoco-mjx probes its optional MuJoCo Warp backend at import and prints when `warp` is absent;
-    sim uses the JAX backend only, so those lines are noise in every command. Any other output of
-    the import is passed through unchanged.
-    """
-    import contextlib
-    import io
-    import sys
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        import mujoco.mjx  # noqa: F401
-    rest = [ln for ln in buf.getvalue().splitlines()
-            if not ln.startswith(("Failed to import warp:", "Failed to import mujoco_warp:"))]
-    if rest:
-        print("\n".join(rest), file=sys.stdout)
-
-
-_import_mjx_quietly()

@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from sim import robot as robot_lib
+from sim._mjx import mjx
 
 
 def _check(qpos, effort):

@@ -32,10 +32,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from sim import robot as robot_lib
 from sim import servo as servo_lib
+from sim._mjx import mjx
 
 
 @struct.dataclass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,19 @@ def test_items_layout_and_latest_vs_best(tmp_path, debug_config):
     np.testing.assert_array_equal(_first_leaf(params), _first_leaf(written[30]))
     with pytest.raises(checkpoint.CheckpointError, match=r"no checkpoint of step 15.*\[10, 20, 30\]"):
         checkpoint.load_for_inference(tmp_path / "run", step=15)
+
+
+def test_loading_logs_no_read_only_notices(tmp_path, debug_config, caplog):
+    # orbax restates read_only=True as warnings on every load; sim.eval and Policy users saw them
+    # as problems. Other orbax warnings must still come through.
+    write_fake_checkpoint(tmp_path / "run", debug_config, steps=(10,))
+    with caplog.at_level("WARNING"):
+        checkpoint.load_for_inference(tmp_path / "run")
+    assert not [r for r in caplog.records if "read only" in r.getMessage()
+                or "read_only" in r.getMessage()]
+    with caplog.at_level("WARNING"):
+        logging.getLogger("absl").warning("an orbax warning")
+    assert "an orbax warning" in caplog.text
 
 
 def _truncate_step(run_dir: Path, step: int) -> None:

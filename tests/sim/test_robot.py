@@ -132,3 +132,14 @@ def test_importing_sim_sets_the_xla_flag_unless_user_set():
     env["XLA_FLAGS"] = "--xla_dump_to=/tmp/x"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "--xla_dump_to=/tmp/x"
+
+
+def test_sim_imports_print_nothing_and_report_needs_no_mujoco():
+    # mujoco-mjx prints "Failed to import warp" without the optional Warp backend: sim._mjx
+    # swallows exactly those lines; sim.report (tables, plots) stays free of MuJoCo and jax
+    code = ("import sys, sim.report; print('mujoco' in sys.modules, 'jax' in sys.modules); "
+            "import sim.tasks")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "False False\n"
