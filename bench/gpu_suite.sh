@@ -22,6 +22,12 @@ export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
 [ $# -gt 0 ] || { sed -n 2,20p "$0"; exit 2; }
+for part in "$@"; do  # refuse a misspelt part before spending device time on the install
+  case $part in
+  latency | train:* | lerobot | eval | mjx:*) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS)"; exit 2 ;;
+  esac
+done
 
 python3 -m pip install -q --no-index --no-deps --find-links .wheels .wheels/*.whl \
   && python3 -m pip install -q --no-deps --no-build-isolation -e . || exit 1
@@ -63,6 +69,5 @@ for part in "$@"; do
       step 115 mjx_throughput.log python3 bench/mjx_throughput.py --tasks "$task" \
         --batches 1 64 1024 --out "$OUT/mjx_throughput.jsonl"
     done ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS)"; exit 2 ;;
   esac
 done

@@ -418,11 +418,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--demos", type=Path, default=None,
                    help="Foam Stop dataset whose demonstrations the Fₓ figure compares against")
     args = p.parse_args(argv)
+    missing = [str(f) for f in args.rollouts if not f.is_file()]
+    if missing:
+        p.error(f"no rollouts file {', '.join(missing)} (sim.eval / sim.experiment write them "
+                "under <results>/rollouts/)")
     demo_fx = None
     if args.demos is not None:
+        from actjax.dataset import DatasetError
         from sim.eval import demo_force_x  # needs mujoco; the rest of the report does not
 
-        demo_fx = demo_force_x(args.demos)
+        try:
+            demo_fx = demo_force_x(args.demos)
+        except DatasetError as e:
+            p.error(f"--demos: {e}")
     write_report([Rollouts.load(f) for f in args.rollouts], args.out, demo_fx=demo_fx)
 
 

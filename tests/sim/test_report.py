@@ -126,3 +126,14 @@ def test_equilibrium_error_and_full_report(tmp_path):
 def test_equilibrium_needs_demos_of_every_mode():
     with pytest.raises(ValueError, match="no demonstrations of mode 'h8'"):
         equilibrium_errors([_foam("act", 1.0)], {"h4": [np.ones(60)], "h6": [np.ones(60)]})
+
+
+def test_report_cli_names_a_missing_rollouts_file(tmp_path, capsys):
+    from sim.report import main
+
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path / "gone.npz"), "--out", str(tmp_path / "out")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "no rollouts file" in err and "gone.npz" in err
+    assert not (tmp_path / "out").exists()
