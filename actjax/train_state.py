@@ -76,13 +76,15 @@ def train_step(config: Config, key: jax.Array, state: TrainState, batch: dict) -
     def loss_fn(params):
         model = nnx.merge(state.graphdef, params, state.rest)
         pred, (mu, logvar) = model(obs, action, is_pad, key=key, train=True)
-        return act_loss(pred, action, is_pad, mu, logvar, kl_weight=config.train.kl_weight,
-                        kind=config.train.loss)
+        with jax.named_scope("loss"):
+            return act_loss(pred, action, is_pad, mu, logvar, kl_weight=config.train.kl_weight,
+                            kind=config.train.loss)
 
     (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = make_optimizer(config.train).update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+    with jax.named_scope("optimizer"):
+        updates, opt_state = make_optimizer(config.train).update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 

@@ -12,6 +12,8 @@
 #   lerobot         LeRobot's train step, batch 8/16, fp32/bf16 autocast [~80 s]
 #   eval            whole sim.eval program, N = 1024, 4096
 #   mjx:T[,T..]     MJX control-step throughput per task at batch 1, 64, 1024
+#   profile:D[,D..] jax.profiler trace of the batch-16 train step in dtype D (float32, bfloat16),
+#                   summarised per kernel kind and model part (bench/profile_train.py) [~130 s each]
 # Needs two git-ignored wheel folders in the repo root, carried to the device machine:
 #   .wheels      mujoco, mujoco-mjx, tyro (../shared/device/fetch-wheels.sh makes it)
 #   .wheels_ref  lerobot 0.6.1 and the few packages its ACT import needs (bench/reference_lerobot.py)
@@ -24,8 +26,8 @@ mkdir -p "$OUT"
 [ $# -gt 0 ] || { sed -n 2,20p "$0"; exit 2; }
 for part in "$@"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | eval | mjx:*) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS)"; exit 2 ;;
+  latency | train:* | lerobot | eval | mjx:* | profile:*) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS, profile:DTYPES)"; exit 2 ;;
   esac
 done
 
@@ -68,6 +70,13 @@ for part in "$@"; do
     for task in $(echo "${part#mjx:}" | tr , ' '); do
       step 115 mjx_throughput.log python3 bench/mjx_throughput.py --tasks "$task" \
         --batches 1 64 1024 --out "$OUT/mjx_throughput.jsonl"
+    done ;;
+  profile:*)
+    for dt in $(echo "${part#profile:}" | tr , ' '); do
+      step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --out /tmp/profile
+      cp /tmp/profile/profile_"$dt"_b16.json "$OUT"/ 2>/dev/null
+      xplane=$(find /tmp/profile/trace_"$dt"_b16 -name '*.xplane.pb' | head -1)
+      [ -n "$xplane" ] && gzip -c "$xplane" >"$OUT/xplane_${dt}_b16.pb.gz"  # for xprof, back here
     done ;;
   esac
 done

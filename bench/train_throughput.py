@@ -57,7 +57,8 @@ def loadavg() -> str:
         return "n/a"
 
 
-def bench_one(name: str, batch: int, dtype: str, steps: int, warmup: int) -> dict:
+def build_step(name: str, batch: int, dtype: str):
+    """(jitted train step, key, state, batch on the devices) for config `name` at `batch`/`dtype`."""
     base = get_config(name)
     cfg = dataclasses.replace(
         base, model=dataclasses.replace(base.model, compute_dtype=dtype),
@@ -77,7 +78,11 @@ def bench_one(name: str, batch: int, dtype: str, steps: int, warmup: int) -> dic
     batch_np = {"obs": m.fake_obs(batch), "action": action, "action_is_pad": is_pad}
     data = sharding.to_global(batch_np, mesh, batch)
     step_fn, _ = compiled_steps(step_config(cfg), mesh)
-    key = jax.random.PRNGKey(0)
+    return step_fn, jax.random.PRNGKey(0), state, data
+
+
+def bench_one(name: str, batch: int, dtype: str, steps: int, warmup: int) -> dict:
+    step_fn, key, state, data = build_step(name, batch, dtype)
     t0 = time.perf_counter()
     state, metrics = step_fn(key, state, data)
     jax.block_until_ready(metrics)

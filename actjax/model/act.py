@@ -130,13 +130,15 @@ class ACT(nnx.Module):
             z = jnp.zeros((b, c.latent_dim), jnp.float32)
 
         tokens, pos = self._encoder_inputs(obs, state, z)
-        memory = self.encoder(tokens, pos, None, dropout_keys)
+        with jax.named_scope("encoder"):
+            memory = self.encoder(tokens, pos, None, dropout_keys)
 
-        query_pos = jnp.broadcast_to(self.decoder_pos_embed.embedding[...][None], (b, c.chunk, c.hidden_dim))
-        queries = jnp.zeros((b, c.chunk, c.hidden_dim), jnp.float32)
-        n_effective = 1 if c.decoder_output == "first" else c.n_decoder_layers
-        hidden = self.decoder(queries, memory, query_pos, pos, n_effective, dropout_keys)
-        pred = self.action_head(hidden).astype(jnp.float32)
+        with jax.named_scope("decoder"):
+            query_pos = jnp.broadcast_to(self.decoder_pos_embed.embedding[...][None], (b, c.chunk, c.hidden_dim))
+            queries = jnp.zeros((b, c.chunk, c.hidden_dim), jnp.float32)
+            n_effective = 1 if c.decoder_output == "first" else c.n_decoder_layers
+            hidden = self.decoder(queries, memory, query_pos, pos, n_effective, dropout_keys)
+            pred = self.action_head(hidden).astype(jnp.float32)
 
         pred = pred.reshape(*batch_shape, c.chunk, c.action_dim)
         if mu is not None:
@@ -150,6 +152,7 @@ class ACT(nnx.Module):
             return self.robot_state_input_proj
         return self.vae_encoder_robot_state_input_proj if which == "vae" else self.encoder_robot_state_input_proj
 
+    @jax.named_scope("cvae_encoder")  # named scopes label the ops in profiles (bench/profile_train.py)
     def _posterior(self, state, action, action_is_pad, keys):
         c = self.config
         b = state.shape[0]
@@ -184,6 +187,7 @@ class ACT(nnx.Module):
         tokens = jnp.concatenate([t.astype(jnp.float32) for t in tokens], axis=1)
         return tokens, jnp.concatenate(pos, axis=1)
 
+    @jax.named_scope("backbone")
     def _image_features(self, images: dict):
         c = self.config
         # All cameras through the one backbone as a single batch.
