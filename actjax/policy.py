@@ -46,11 +46,11 @@ def select_obs(model_config: ModelConfig, obs: dict) -> dict:
 
 def make_chunk_fn(
     config: Config, graphdef: nnx.GraphDef, norm_stats: NormStats
-) -> Callable[[nnx.State, dict], jax.Array]:
+) -> Callable[[dict, dict], jax.Array]:
     """Pure `(params, obs) -> chunk` in real units with z = 0 (not jitted)."""
     model_config = config.model
 
-    def chunk_fn(params: nnx.State, obs: dict) -> jax.Array:
+    def chunk_fn(params: dict, obs: dict) -> jax.Array:
         obs = select_obs(model_config, obs)
         obs = jax.tree.map(jnp.asarray, obs)
         low_dim = {k: v.astype(jnp.float32) for k, v in obs.items() if k != "images"}
@@ -166,7 +166,8 @@ class Policy:
         model = merge_params(graphdef, abstract, params)
         self.graphdef, state = nnx.split(model)
         # bf16 configs: matmul kernels cast once here, not inside every call (actjax.model.precision)
-        self.params: nnx.State = jax.device_put(cast_for_inference(state, config.model))
+        # A pure dict, not nnx.State: it flattens in C++ at every call (actjax.train_state).
+        self.params: dict = jax.device_put(nnx.to_pure_dict(cast_for_inference(state, config.model)))
         self.chunk_fn = make_chunk_fn(config, self.graphdef, norm_stats)
         self._infer = jax.jit(self.chunk_fn)
         self.compile_s: float | None = None

@@ -1,7 +1,10 @@
 """Functional training core: TrainState, the AdamW optimizer, `train_step` and `eval_step`.
 
 Flax NNX used functionally: the model is split once into (graphdef, params, rest) and merged
-inside the jitted step. `rest` holds non-trainable state (frozen BatchNorm statistics).
+inside the jitted step. `rest` holds non-trainable state (frozen BatchNorm statistics). Both are
+pure dicts of arrays, not nnx.State: a jitted call flattens plain dicts in C++, while nnx.State's
+Variables flatten in Python, which took ≈ 20 ms of host time per step for the paper config on the
+H100 (bench/RESULTS.md) and left the GPU waiting.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ from actjax.normalize import NormStats
 @struct.dataclass
 class TrainState:
     step: jax.Array  # int32 scalar: number of optimizer steps taken
-    params: nnx.State  # nnx.Param leaves (trained)
-    rest: nnx.State  # everything else in the model (frozen statistics), constant
+    params: dict  # pure dict of the nnx.Param leaves (trained)
+    rest: dict  # pure dict of everything else in the model (frozen statistics), constant
     opt_state: optax.OptState
     norm_stats: NormStats
     graphdef: nnx.GraphDef = struct.field(pytree_node=False)
@@ -49,9 +52,10 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
     return tx
 
 
-def split_model(model: ACT) -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
+def split_model(model: ACT) -> tuple[nnx.GraphDef, dict, dict]:
+    """(graphdef, params, rest) with params and rest as pure dicts; nnx.merge takes them back."""
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    return graphdef, params, rest
+    return graphdef, nnx.to_pure_dict(params), nnx.to_pure_dict(rest)
 
 
 def init_train_state(config: Config, model: ACT, norm_stats: NormStats) -> TrainState:
@@ -100,7 +104,7 @@ def eval_step(config: Config, state: TrainState, batch: dict) -> dict:
 
 def model_pure_dict(state: TrainState) -> dict:
     """The model's full state (params + frozen statistics) as a pure dict, for checkpoints."""
-    return nnx.to_pure_dict(nnx.merge_state(state.params, state.rest))
+    return nnx.to_pure_dict(nnx.state(nnx.merge(state.graphdef, state.params, state.rest)))
 
 
 def build_model(config: Config):

@@ -14,6 +14,8 @@
 #   mjx:T[,T..]     MJX control-step throughput per task at batch 1, 64, 1024
 #   profile:D[,D..] jax.profiler trace of the batch-16 train step in dtype D (float32, bfloat16),
 #                   summarised per kernel kind and model part (bench/profile_train.py) [~130 s each]
+#   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
+#                   (bench/train_variants.py; baseline,strided_maxpool,fold_bn,rbg, + combines)
 # Needs two git-ignored wheel folders in the repo root, carried to the device machine:
 #   .wheels      mujoco, mujoco-mjx, tyro (../shared/device/fetch-wheels.sh makes it)
 #   .wheels_ref  lerobot 0.6.1 and the few packages its ACT import needs (bench/reference_lerobot.py)
@@ -26,8 +28,8 @@ mkdir -p "$OUT"
 [ $# -gt 0 ] || { sed -n 2,20p "$0"; exit 2; }
 for part in "$@"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | eval | mjx:* | profile:*) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS, profile:DTYPES)"; exit 2 ;;
+  latency | train:* | lerobot | eval | mjx:* | profile:* | variants:*) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot, eval, mjx:TASKS, profile:DTYPES, variants:V)"; exit 2 ;;
   esac
 done
 
@@ -71,6 +73,9 @@ for part in "$@"; do
       step 115 mjx_throughput.log python3 bench/mjx_throughput.py --tasks "$task" \
         --batches 1 64 1024 --out "$OUT/mjx_throughput.jsonl"
     done ;;
+  variants:*)
+    step 270 train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 \
+      --variants $(echo "${part#variants:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;
   profile:*)
     for dt in $(echo "${part#profile:}" | tr , ' '); do
       step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --out /tmp/profile

@@ -194,7 +194,7 @@ def test_load_from_a_run_folder_gives_the_same_chunks(state_policy, tmp_path):
     from actjax import checkpoint
 
     manager = checkpoint.make_manager(tmp_path)
-    pure = jax.tree.map(np.asarray, nnx.to_pure_dict(state_policy.params))
+    pure = jax.tree.map(np.asarray, state_policy.params)
     checkpoint.save(
         manager, 7, params=pure, train_state={"step": np.int32(7)},
         assets=checkpoint.make_assets(state_policy.config, state_policy.norm_stats),
