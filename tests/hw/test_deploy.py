@@ -31,13 +31,11 @@ def debug_policy():
 
 @pytest.fixture(scope="session")
 def debug_run(tmp_path_factory, debug_policy):
-    from flax import nnx
-
     from actjax import checkpoint
 
     run = tmp_path_factory.mktemp("runs") / "debug-test"
     mgr = checkpoint.make_manager(run)
-    params = nnx.to_pure_dict(debug_policy.params)
+    params = debug_policy.params  # a pure dict of arrays
     checkpoint.save(mgr, 1, params=params, train_state={"step": np.array(1)},
                     assets=checkpoint.make_assets(debug_policy.config, debug_policy.norm_stats))
     mgr.close()
