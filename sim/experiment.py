@@ -3,7 +3,8 @@
 For every task: record demonstrations with the scripted teleoperator if the dataset is missing
 (`python -m sim.record`); for every (task, variant, seed): train `<task>_<variant>` with that seed
 (`python -m actjax.train`, skipped when the run already finished, so an interrupted experiment
-continues where it stopped); evaluate each checkpoint in one batched MJX program (`sim.eval`);
+continues where it stopped); evaluate each checkpoint in one batched MJX program (`sim.eval`),
+unless an earlier invocation already saved its rollouts with the same seeds and episode count;
 then write into one results folder:
 
     results.md            the paper-style table, every cell "rate [lo, hi] (n)", + Foam Stop table
@@ -25,6 +26,7 @@ import platform
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
@@ -96,6 +98,28 @@ def run_finished(run: Path, steps: int) -> bool:
     return bool(done) and max(done) >= steps
 
 
+def saved_rollouts(path: Path, run: Path, task: str, variant: str, seed: int, eval_seed: int,
+                   episodes: int):
+    """The rollouts an earlier invocation saved for this run, or None when they no longer describe
+    it: another task, variant, seed or episode count, or written before the run's last checkpoint
+    (the run was trained further since)."""
+    from sim.report import Rollouts
+
+    if not path.exists():
+        return None
+    try:
+        roll = Rollouts.load(path)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # damaged or foreign: evaluate again
+        return None
+    checkpoints = [f.stat().st_mtime for f in (run / "checkpoints").rglob("*") if f.is_file()]
+    if not checkpoints or path.stat().st_mtime < max(checkpoints):
+        return None
+    if (roll.task, roll.variant, roll.train_seed, roll.eval_seed, roll.n) != (
+            task, variant, seed, eval_seed, episodes):
+        return None
+    return roll
+
+
 def main(argv: list[str] | None = None) -> Path:
     import tyro
     from rich.console import Console
@@ -139,7 +163,9 @@ def main(argv: list[str] | None = None) -> Path:
             steps = args.steps or config.train.steps
             for seed in args.seeds:
                 run = run_path(out, task, variant, seed)
-                if not run_finished(run, steps):
+                saved = out / "rollouts" / f"{task}-{variant}-seed{seed}.npz"
+                trained = not run_finished(run, steps)
+                if trained:
                     cmd = [sys.executable, "-m", "actjax.train", "--config", config.name,
                            "--run-dir", str(run), "--data.path", str(data),
                            "--train.seed", str(seed), "--train.steps", str(steps)]
@@ -150,17 +176,23 @@ def main(argv: list[str] | None = None) -> Path:
                     elif run.exists():
                         cmd += ["--overwrite"]
                     _run(cmd, log)
-                res = sim_eval.evaluate_checkpoint(run, task=task, episodes=args.episodes,
-                                                   seed=args.eval_seed)
-                roll = res.rollouts
-                roll.train_seed = seed
-                roll.save(out / "rollouts" / f"{task}-{variant}-seed{seed}.npz")
+                roll = None if trained else saved_rollouts(
+                    saved, run, task, variant, seed, args.eval_seed, args.episodes)
+                entry = {"task": task, "variant": variant, "seed": seed, "run": str(run)}
+                if roll is not None:
+                    console.print(f"{task} {variant} seed {seed}: reusing {saved}")
+                    entry["reused"] = str(saved)
+                else:
+                    res = sim_eval.evaluate_checkpoint(run, task=task, episodes=args.episodes,
+                                                       seed=args.eval_seed)
+                    roll = res.rollouts
+                    roll.train_seed = seed
+                    roll.save(saved)
+                    entry.update(compile_s=round(res.seconds_compile, 1), run_s=round(res.seconds_run, 1),
+                                 control_steps_per_s=round(res.steps_per_second))
                 rollouts.append(roll)
-                meta["evaluations"].append({
-                    "task": task, "variant": variant, "seed": seed, "run": str(run),
-                    "success": float(roll.success["success"].mean()), "n": roll.n,
-                    "compile_s": round(res.seconds_compile, 1), "run_s": round(res.seconds_run, 1),
-                    "control_steps_per_s": round(res.steps_per_second)})
+                meta["evaluations"].append({**entry, "success": float(roll.success["success"].mean()),
+                                            "n": roll.n})
                 save_meta()
     files = write_report(rollouts, out, demo_fx=demo_fx,
                          settings={k: v for k, v in dataclasses.asdict(args).items()})
