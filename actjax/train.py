@@ -334,4 +334,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    from actjax import compile_cache
+
+    compile_cache.enable()
     main()

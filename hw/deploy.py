@@ -119,4 +119,7 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
+    from actjax import compile_cache
+
+    compile_cache.enable()
     main()

@@ -517,4 +517,7 @@ def demo_force_x(dataset_path: str | Path) -> dict[str, list[np.ndarray]]:
 
 
 if __name__ == "__main__":
+    from actjax import compile_cache
+
+    compile_cache.enable()
     main()

@@ -209,4 +209,7 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
+    from actjax import compile_cache
+
+    compile_cache.enable()
     main()

@@ -253,4 +253,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from actjax import compile_cache
+
+    compile_cache.enable()
     main()
