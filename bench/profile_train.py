@@ -61,7 +61,8 @@ def _kind(opcode: str, target: str, line: str) -> str:
         return "convolution"
     if "fmha" in t or "flash" in t:
         return "attention"
-    if "gemm" in t or "matmul" in t or opcode == "dot" or "__triton_gemm" in line or "kind=kCustom" in line and "dot" in line:
+    if ("gemm" in t or "matmul" in t or opcode == "dot" or "__triton_gemm" in line
+            or ("kind=kCustom" in line and "dot" in line)):
         return "matmul"
     if opcode in ("copy", "transpose") or "copy_fusion" in line or "transpose" in line.split("=")[0]:
         return "copy/transpose"

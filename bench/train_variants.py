@@ -46,6 +46,19 @@ def strided_maxpool():
         resnet.on_cpu = saved
 
 
+def _pool_and_layers(net, x):
+    """ResNet18.__call__ after its stem (conv1, bn1, relu): max-pool, then layer1..layer4."""
+    if resnet.on_cpu():
+        x = resnet.max_pool_3x3_s2(x)
+    else:
+        from flax import nnx
+        x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+    for name in ("layer1", "layer2", "layer3", "layer4"):
+        for block in getattr(net, name):
+            x = block(x)
+    return x
+
+
 def _conv_folded(conv, bn, x, stride, pad, matmul_dtype):
     scale = bn.weight[...] * jax.lax.rsqrt(bn.running_var[...] + resnet.BN_EPS)
     shift = bn.bias[...] - bn.running_mean[...] * scale
@@ -74,15 +87,7 @@ def fold_bn():
 
     def net(self, x):
         x = jax.nn.relu(_conv_folded(self.conv1, self.bn1, x.astype(self.dtype), 2, 3, None))
-        if resnet.on_cpu():
-            x = resnet.max_pool_3x3_s2(x)
-        else:
-            from flax import nnx
-            x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-        for name in ("layer1", "layer2", "layer3", "layer4"):
-            for b in getattr(self, name):
-                x = b(x)
-        return x
+        return _pool_and_layers(self, x)
 
     resnet.BasicBlock.__call__, resnet.ResNet18.__call__ = block, net
     try:
@@ -109,15 +114,7 @@ def s2d_conv1():
     def net(self, x):
         x = conv1_space_to_depth(x, self.conv1.kernel[...], self.conv1.dtype or x.dtype)
         x = jax.nn.relu(self.bn1(x))
-        if resnet.on_cpu():
-            x = resnet.max_pool_3x3_s2(x)
-        else:
-            from flax import nnx
-            x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-        for name in ("layer1", "layer2", "layer3", "layer4"):
-            for b in getattr(self, name):
-                x = b(x)
-        return x
+        return _pool_and_layers(self, x)
 
     resnet.ResNet18.__call__ = net
     try:
