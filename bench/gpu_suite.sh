@@ -33,8 +33,11 @@ for part in "$@"; do  # refuse a misspelt part before spending device time on th
   esac
 done
 
-python3 -m pip install -q --no-index --no-deps --find-links .wheels .wheels/*.whl \
-  && python3 -m pip install -q --no-deps --no-build-isolation -e . || exit 1
+python3 -m pip install -q --no-index --no-deps --find-links .wheels .wheels/*.whl || exit 1
+# every command below also runs from the checkout, so an old setuptools there (the project needs
+# >= 77 to build) costs nothing
+python3 -m pip install -q --no-deps --no-build-isolation -e . 2>/dev/null \
+  || echo "(actjax not installed; running from the checkout)"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 
 step() {  # step SECONDS LOGNAME CMD...: run one benchmark under its own limit, log it, never abort
