@@ -17,14 +17,17 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
-import sim  # noqa: F401  (XLA_FLAGS before jax initialises)
-import jax
-import mujoco
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout, too
 
-from sim.tasks import TASKS, make
+import sim  # noqa: E402, F401, I001  (XLA_FLAGS before jax initialises)
+import jax  # noqa: E402
+import mujoco  # noqa: E402
+
+from sim.tasks import TASKS, make  # noqa: E402
 
 
 def _loadavg() -> str:
