@@ -25,6 +25,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from unittest import mock
 
 import jax
 import numpy as np
@@ -36,27 +37,8 @@ from actjax import train_state  # noqa: E402
 from actjax.model import resnet  # noqa: E402
 
 
-@contextlib.contextmanager
 def strided_maxpool():
-    saved = resnet.on_cpu
-    resnet.on_cpu = lambda: True  # in resnet.py on_cpu only picks the max-pool form
-    try:
-        yield
-    finally:
-        resnet.on_cpu = saved
-
-
-def _pool_and_layers(net, x):
-    """ResNet18.__call__ after its stem (conv1, bn1, relu): max-pool, then layer1..layer4."""
-    if resnet.on_cpu():
-        x = resnet.max_pool_3x3_s2(x)
-    else:
-        from flax import nnx
-        x = nnx.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-    for name in ("layer1", "layer2", "layer3", "layer4"):
-        for block in getattr(net, name):
-            x = block(x)
-    return x
+    return mock.patch.object(resnet, "on_cpu", lambda: True)  # in resnet.py it only picks the pool
 
 
 def _conv_folded(conv, bn, x, stride, pad, matmul_dtype):
@@ -73,27 +55,24 @@ def _conv_folded(conv, bn, x, stride, pad, matmul_dtype):
     return y + shift.astype(y.dtype)
 
 
-@contextlib.contextmanager
+def _folded_block(self, x):
+    y = jax.nn.relu(_conv_folded(self.conv1, self.bn1, x, self.stride, 1, self.matmul_dtype))
+    y = _conv_folded(self.conv2, self.bn2, y, 1, 1, self.matmul_dtype)
+    if self.downsample is not None:
+        conv, bn = self.downsample
+        x = _conv_folded(conv, bn, x, self.stride, 0, self.matmul_dtype)
+    return jax.nn.relu(y + x)
+
+
+def _folded_stem(self, x):
+    return jax.nn.relu(_conv_folded(self.conv1, self.bn1, x.astype(self.dtype), 2, 3, None))
+
+
 def fold_bn():
-    block_call, net_call = resnet.BasicBlock.__call__, resnet.ResNet18.__call__
-
-    def block(self, x):
-        y = jax.nn.relu(_conv_folded(self.conv1, self.bn1, x, self.stride, 1, self.matmul_dtype))
-        y = _conv_folded(self.conv2, self.bn2, y, 1, 1, self.matmul_dtype)
-        if self.downsample is not None:
-            conv, bn = self.downsample
-            x = _conv_folded(conv, bn, x, self.stride, 0, self.matmul_dtype)
-        return jax.nn.relu(y + x)
-
-    def net(self, x):
-        x = jax.nn.relu(_conv_folded(self.conv1, self.bn1, x.astype(self.dtype), 2, 3, None))
-        return _pool_and_layers(self, x)
-
-    resnet.BasicBlock.__call__, resnet.ResNet18.__call__ = block, net
-    try:
-        yield
-    finally:
-        resnet.BasicBlock.__call__, resnet.ResNet18.__call__ = block_call, net_call
+    stack = contextlib.ExitStack()
+    stack.enter_context(mock.patch.object(resnet.BasicBlock, "__call__", _folded_block))
+    stack.enter_context(mock.patch.object(resnet.ResNet18, "stem", _folded_stem))
+    return stack
 
 
 def conv1_space_to_depth(x, kernel, dtype):
@@ -107,20 +86,12 @@ def conv1_space_to_depth(x, kernel, dtype):
     return jax.lax.conv_general_dilated(xs, ks, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@contextlib.contextmanager
+def _s2d_stem(self, x):
+    return jax.nn.relu(self.bn1(conv1_space_to_depth(x, self.conv1.kernel[...], self.conv1.dtype or x.dtype)))
+
+
 def s2d_conv1():
-    net_call = resnet.ResNet18.__call__
-
-    def net(self, x):
-        x = conv1_space_to_depth(x, self.conv1.kernel[...], self.conv1.dtype or x.dtype)
-        x = jax.nn.relu(self.bn1(x))
-        return _pool_and_layers(self, x)
-
-    resnet.ResNet18.__call__ = net
-    try:
-        yield
-    finally:
-        resnet.ResNet18.__call__ = net_call
+    return mock.patch.object(resnet.ResNet18, "stem", _s2d_stem)
 
 
 @contextlib.contextmanager

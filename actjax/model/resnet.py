@@ -145,7 +145,7 @@ class ResNet18(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, x):
-        x = jax.nn.relu(self.bn1(self.conv1(x.astype(self.dtype))))
+        x = self.stem(x)
         # torch MaxPool2d(3, 2, padding=1) pads with -inf.
         if on_cpu():
             x = max_pool_3x3_s2(x)
@@ -155,3 +155,7 @@ class ResNet18(nnx.Module):
             for block in getattr(self, name):
                 x = block(x)
         return x
+
+    def stem(self, x):
+        """conv1 (7x7, stride 2), bn1, ReLU: the part before the max-pool."""
+        return jax.nn.relu(self.bn1(self.conv1(x.astype(self.dtype))))
