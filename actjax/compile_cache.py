@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, switched on by the command-line entry points.
 
 Compiling is most of every command's start-up: 60–100 s for the paper-config train step on an
-H100 or H200, 10–25 s for a 3-camera policy on the CPU, 15–40 s for each MJX program. With the
+H100 or H200, 5–25 s for a 3-camera policy on the 2-core CPU, 15–40 s for each MJX program. With the
 cache, a later run of the same program with the same shapes loads the executable from disk.
 Folder: $ACTJAX_COMPILATION_CACHE (set it empty to switch the cache off), else
 $JAX_COMPILATION_CACHE_DIR if the user set that, else ~/.cache/actjax/jax. Library calls
