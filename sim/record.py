@@ -139,9 +139,24 @@ class DemoRunner:
 
 
 @functools.lru_cache(maxsize=8)
-def get_demo_runner(task_name: str, batch: int, chunk: int = CHUNK, world: bool = False) -> DemoRunner:
-    """Shared compiled runners (tests and the CLI reuse one per task and batch size)."""
-    return DemoRunner(make(task_name), batch=batch, chunk=chunk, world=world)
+def get_demo_runner(task_name, batch: int, chunk: int = CHUNK, world: bool = False) -> DemoRunner:
+    """Shared compiled runners (tests and the CLI reuse one per task and batch size). `task_name`:
+    a registered name (default config), or a task object (e.g. sim.experiment's swept physics)."""
+    task = make(task_name) if isinstance(task_name, str) else task_name
+    return DemoRunner(task, batch=batch, chunk=chunk, world=world)
+
+
+_SOURCE = "sim.record scripted teleop (MJX); task config "  # DatasetMeta.source, then the JSON
+
+
+def task_config_json(config) -> str:
+    """A task config as the dataset's meta.source records it (sim.experiment compares it)."""
+    return json.dumps(dataclasses.asdict(config), default=str)
+
+
+def recorded_task_config(meta: DatasetMeta) -> str | None:
+    """The task config JSON of a dataset this module recorded (None for any other dataset)."""
+    return meta.source[len(_SOURCE):] if meta.source.startswith(_SOURCE) else None
 
 
 def success_summary(task, metrics, modes) -> dict:
@@ -210,21 +225,22 @@ def plot_cue(task, traj, modes, path: Path, joint: int = 1) -> Path:
     return path
 
 
-def record(task_name: str, episodes: int, seed: int, out: Path, batch: int, plot: bool,
+def record(task_name, episodes: int, seed: int, out: Path, batch: int, plot: bool,
            exist_ok: bool = False, cameras: tuple[str, ...] = (),
            image_size: tuple[int, int] = (120, 160)) -> dict:
+    """Record `episodes` demonstrations of `task_name` (a registered name or a task object)."""
     if episodes < 1:
         raise RecordError(f"--episodes must be >= 1, got {episodes}")
     keys = record_keys(seed, episodes)  # refuses evaluation's seeds before anything is written
     runner = get_demo_runner(task_name, min(batch, episodes), world=bool(cameras))
     task = runner.task
+    task_name = task.name
     # a wrong camera name or size fails here, before the store is created
     renderer = HostRenderer(task, cameras, image_size) if cameras else None
     meta = DatasetMeta(fps=1.0 / task.config.ctrl_dt, task=task_name, robot="aloha_solo_mjx",
                        env_state_dim=task.env_state_dim, camera_names=tuple(cameras),
                        image_size=tuple(image_size) if cameras else None,
-                       source="sim.record scripted teleop (MJX); task config "
-                              f"{json.dumps(dataclasses.asdict(task.config), default=str)}")
+                       source=_SOURCE + task_config_json(task.config))
     store = EpisodeStore.create(out, meta, exist_ok=exist_ok)
     all_traj, all_metrics, all_modes = [], [], []
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
