@@ -100,3 +100,40 @@ def policy_controller(policy: Policy):
 
     ctrl = dataclasses.replace(policy.controller(), chunk_fn=chunk_fn)
     return ctrl, {"model": policy.params, "norm": policy.norm_stats}
+
+
+class RunGroups:
+    """Many policies in one batch: group g holds `n_runs[g]` runs of one controller (same config,
+    so same parameter shapes); their params come stacked on a leading run axis, `params[g]`.
+
+    Worlds are laid out group by group, run by run: group 0 run 0's `episodes` worlds, then group 0
+    run 1's, ..., then group 1's. Each group's controller steps vmapped over its runs, each run on
+    its own (episodes, ...) slice, so run r acts exactly as it would alone on those worlds; one
+    evaluation program then serves every run of a study task (sim.eval.evaluate_runs)."""
+
+    def __init__(self, controllers, n_runs, episodes: int):
+        if len(controllers) != len(n_runs):
+            raise ValueError(f"{len(controllers)} controllers for {len(n_runs)} run counts")
+        self.controllers, self.n_runs, self.episodes = list(controllers), list(n_runs), episodes
+
+    @property
+    def batch_size(self) -> int:
+        return sum(self.n_runs) * self.episodes
+
+    def init(self, batch_size: int):
+        if batch_size != self.batch_size:
+            raise ValueError(f"RunGroups drives {self.batch_size} worlds ({sum(self.n_runs)} runs x "
+                             f"{self.episodes} episodes), not {batch_size}")
+        return [jax.tree.map(lambda x, r=r: jnp.broadcast_to(x, (r, *x.shape)), c.init(self.episodes))
+                for c, r in zip(self.controllers, self.n_runs, strict=True)]
+
+    def step(self, params, carry, obs):
+        n, offset, carries, actions = self.episodes, 0, [], []
+        for ctrl, r, p, c in zip(self.controllers, self.n_runs, params, carry, strict=True):
+            group_obs = jax.tree.map(lambda x, o=offset, r=r: x[o:o + r * n].reshape((r, n, *x.shape[1:])),
+                                     obs)
+            c, action = jax.vmap(ctrl.step)(p, c, group_obs)
+            carries.append(c)
+            actions.append(action.reshape((r * n, *action.shape[2:])))
+            offset += r * n
+        return carries, jnp.concatenate(actions)

@@ -12,6 +12,11 @@ step of the batch, with the frames of its cameras rendered on the host in betwee
 (sim.render.HostRenderer; small N on a CPU). `--video N` writes MP4s of N rollouts per mode
 (sim.video), rendered afterwards from the recorded world qpos.
 
+`evaluate_runs(run_dirs, ...)` evaluates many state-only runs of one task in ONE program: runs
+of equal model config stacked on a run axis and vmapped (sim.controllers.RunGroups), groups of
+other parameter shapes (act / act_tau) on their own worlds in the same scan, so the MJX physics
+compiles once for every run of a study task (sim.experiment uses it).
+
 Seeds: evaluation episodes never reuse a recording's reset keys (sim.seeds): `--seed S` draws
 them from the root seed 2**20 + S, recordings from roots below 2**20.
 """
@@ -35,13 +40,14 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
 import sim  # noqa: F401  (sets the MJX CPU XLA flag before jax initialises)
+from actjax.checkpoint import latest_step
 from actjax.cli import entry_point
 from sim import tasks as sim_tasks
-from sim.controllers import Controller, policy_controller
+from sim.controllers import Controller, RunGroups, policy_controller
 from sim.render import HostRenderer, parse_cameras, parse_image_size
 from sim.report import EvalOutcomes, write_report
 from sim.rollout import Rollout, pick_traces
-from sim.runs import EvalError, check_run, load_checked
+from sim.runs import EvalError, check_run, evaluated_step, load_checked, load_policy
 from sim.seeds import check_eval_seed, eval_keys
 from sim.video import VIDEO_CAMERAS, VIDEO_SIZE, write_rollout_videos
 from sim.wrench import demo_force_x, ee_force_x
@@ -75,14 +81,16 @@ def outcomes(task, states) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 class _ProgressRelay:
     """The progress callback compiled into an evaluation program: it feeds the bar of whichever
-    call is running the program (a cached program outlives the bar of the call that compiled it)."""
+    call is running the program (a cached program outlives the bar of the call that compiled it).
+    `offset`: control steps already done by earlier calls of the same evaluation."""
 
     def __init__(self):
         self.bar: _Progress | None = None
+        self.offset = 0
 
     def __call__(self, t):
         if self.bar is not None:
-            self.bar.update(t)
+            self.bar.update(self.offset + t)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,6 +201,161 @@ def evaluate_checkpoint(run_dir: str | Path, *, task: str | None = None, episode
                                             ctrl.n_action_steps),
                                extra={"checkpoint": str(run_dir), "config": config.name,
                                       "dataset": config.data.path or ""})
+
+
+# The most worlds one call of an evaluation program steps: on the CPU, XLA:CPU hangs in MJX at
+# batch >= 1024 and batch <= 64 never did (bench/RESULTS.md); on an H100 4096 Foam Stop worlds ran
+# in 4 s. More episodes run as several calls of the same compiled program.
+MAX_WORLDS = {"cpu": 64}
+MAX_WORLDS_ACCELERATOR = 4096
+
+
+def default_max_worlds() -> int:
+    return MAX_WORLDS.get(jax.default_backend(), MAX_WORLDS_ACCELERATOR)
+
+
+def _policy_group_key(config, ctrl) -> Hashable:
+    """Runs with equal keys share one vmapped controller: same model (so parameter shapes) and
+    controller settings. The variant is not in it: the target (leader or follower) only changed
+    the training data, so act and act_o (act_tau and act_o_tau) act through the same code."""
+    return (config.model, ctrl.chunk, ctrl.temporal_ensemble, ctrl.ensemble_k, ctrl.n_action_steps)
+
+
+def _pieces(episodes: int, n_runs: int, max_worlds: int) -> tuple[int, int]:
+    """(calls, episodes per run per call): as few calls as `max_worlds` allows, padded evenly."""
+    per_call = max(1, min(episodes, max_worlds // n_runs))
+    calls = -(-episodes // per_call)
+    return calls, -(-episodes // calls)
+
+
+def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 50, seed: int = 0,
+                  record: Sequence[str] = (), show_progress: bool = True, step: int | None = None,
+                  programs: ProgramCache | None = None, max_worlds: int | None = None,
+                  force_x: bool | None = None) -> list[EvalResult]:
+    """Evaluate the checkpoints of several training runs of one task in ONE compiled program.
+
+    Every run plays the same `episodes` worlds (reset keys from `seed`, as `evaluate_checkpoint`
+    gives one run alone). Runs of the same model config (seeds; act with act_o, act_tau with
+    act_o_tau) are stacked on a run axis and step vmapped (sim.controllers.RunGroups); groups of
+    other parameter shapes ride in the same program on their own worlds, so the MJX physics
+    compiles once for all of them. The params are arguments: with `programs`, runs of the same
+    configs (other seeds, a later chunk's runs) reuse the compile. `task`: a registered name, a
+    task object (e.g. with swept physics) or None (the runs' own). More worlds than `max_worlds`
+    (default: `default_max_worlds()`) run as several calls of the program. Returns one EvalResult
+    per run, in order; the compile and run seconds are the whole program's."""
+    run_dirs = list(run_dirs)
+    if not run_dirs:
+        raise EvalError("evaluate_runs needs at least one run folder")
+    if episodes < 1:
+        raise EvalError(f"episodes must be >= 1 (got {episodes})")
+    given = task if isinstance(task, str) or task is None else task.name
+    checked = [check_run(r, given, step) for r in run_dirs]
+    names = sorted({name for _, name in checked})
+    if len(names) > 1:
+        raise EvalError(f"the runs belong to several tasks ({', '.join(names)}); evaluate each "
+                        "task's runs on their own")
+    task = sim_tasks.make(names[0]) if isinstance(task, str) or task is None else task
+    policies = [load_policy(d, step) for d, _ in checked]
+    with_cameras = [str(d) for (d, _), p in zip(checked, policies, strict=True)
+                    if p.config.model.camera_names]
+    if with_cameras:
+        raise EvalError(f"runs {with_cameras} read cameras, whose frames render on the host one "
+                        "run at a time; evaluate them with evaluate_checkpoint (python -m sim.eval)")
+    n_steps = int(task.episode_steps)
+    record = tuple(record)
+    if force_x is None:
+        force_x = task.reports_force_equilibrium
+    if force_x:  # computed from the observed qpos/effort after the scan, like the demos'
+        record += tuple(k for k in ("qpos", "effort") if k not in record)
+
+    groups: dict[Hashable, list[int]] = {}
+    ctrls, params = {}, {}
+    for i, policy in enumerate(policies):
+        ctrl, p = policy_controller(policy)
+        key = _policy_group_key(policy.config, ctrl)
+        groups.setdefault(key, []).append(i)
+        ctrls.setdefault(key, ctrl)
+        params[i] = p
+    # groups in a fixed order (not the runs'): the same runs in any order reuse one program
+    groups = dict(sorted(groups.items(), key=lambda kv: repr(kv[0])))
+    layout = [i for members in groups.values() for i in members]  # world block b is run layout[b]
+    stacked = [jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
+                            *[params[i] for i in members]) for members in groups.values()]
+    n_runs = len(layout)
+    calls, per_call = _pieces(episodes, n_runs, max_worlds or default_max_worlds())
+    keys = np.asarray(eval_keys(seed, episodes))
+    keys = np.concatenate([keys, np.repeat(keys[-1:], calls * per_call - episodes, 0)])
+    obs_keys = tuple(dict.fromkeys(k for p in policies for k in p.config.model.obs_keys()))
+    controller = RunGroups([ctrls[k] for k in groups], [len(m) for m in groups.values()], per_call)
+
+    def call_keys(c: int):
+        return np.tile(keys[c * per_call:(c + 1) * per_call], (n_runs, 1))
+
+    def build() -> _Program:
+        relay = _ProgressRelay()
+        rollout = Rollout(task, controller, traces=pick_traces(record), obs_keys=obs_keys,
+                          progress=relay)
+
+        def evaluation_program(params, keys):  # named: compile logs and counts find it by name
+            return rollout.episode(params, keys, n_steps)
+
+        if show_progress:
+            Console(stderr=True).print(
+                f"compiling the evaluation program ({task.name}: {n_runs} runs in {len(groups)} "
+                f"group(s), {controller.batch_size} worlds a call) ...")
+        return _Program(jax.jit(evaluation_program).lower(stacked, call_keys(0)).compile(), relay)
+
+    t0 = time.perf_counter()
+    key = ("runs", tuple((k, len(m)) for k, m in groups.items()), task.name, task.config, n_steps,
+           record, per_call, obs_keys)
+    program = programs.get_or_build(key, build) if programs is not None else build()
+    t1 = time.perf_counter()
+    bar = (_Progress(n_steps * calls, f"{task.name}: {n_runs} runs x {episodes} episodes")
+           if show_progress else None)
+    got = []
+    program.progress.bar = bar
+    try:
+        if bar:
+            bar.start()
+        for c in range(calls):
+            program.progress.offset = c * n_steps
+            states, traces = jax.block_until_ready(program.compiled(stacked, call_keys(c)))
+            modes, success = outcomes(task, states)
+            fields = {k: np.asarray(v) for k, v in (states.info.get("model_fields") or {}).items()}
+            got.append((modes, success, {k: np.asarray(v) for k, v in traces.items()}, fields))
+    finally:
+        if bar:
+            bar.stop()
+        program.progress.bar, program.progress.offset = None, 0
+    t2 = time.perf_counter()
+
+    def per_run(arrays):
+        """(calls of (n_runs * per_call, ...)) -> (n_runs, episodes, ...) in layout order."""
+        runs = np.concatenate([a.reshape((n_runs, per_call, *a.shape[1:])) for a in arrays], axis=1)
+        return runs[:, :episodes]
+
+    modes = per_run([g[0] for g in got])
+    success = {k: per_run([g[1][k] for g in got]) for k in got[0][1]}
+    traces = {k: per_run([g[2][k] for g in got]) for k in got[0][2]}
+    fields = {k: per_run([g[3][k] for g in got]) for k in got[0][3]}
+    results: list[EvalResult | None] = [None] * n_runs
+    for b, i in enumerate(layout):
+        policy, (run_dir, _) = policies[i], checked[i]
+        run_traces = {k: v[b] for k, v in traces.items()}
+        if force_x:
+            run_traces["force_x"] = ee_force_x(run_traces["qpos"], run_traces["effort"])
+        config = policy.config
+        roll = EvalOutcomes(task.name, config.variant.value, modes[b],
+                            {k: v[b] for k, v in success.items()},
+                            force_x=run_traces.get("force_x"), train_seed=config.train.seed,
+                            eval_seed=seed,
+                            extra={"episode_steps": n_steps, "checkpoint": str(run_dir),
+                                   "config": config.name, "dataset": config.data.path or "",
+                                   "step": evaluated_step(run_dir, step),
+                                   "trained_steps": latest_step(run_dir)})
+        results[i] = EvalResult(roll, t1 - t0, t2 - t1, episodes * n_steps, run_traces,
+                                {k: v[b] for k, v in fields.items()})
+    return results
 
 
 class _Progress:

@@ -349,3 +349,37 @@ def test_mismatches_are_one_line_before_running(foam_run, fake_eval, capsys, arg
     assert exit_.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
     assert re.search(match, err), err
     assert fake_eval == [] and not (foam_run / "eval").exists()
+
+
+class _Toy:
+    """A controller whose action depends on its params, its carry and the observation."""
+
+    def init(self, batch_size):
+        return {"t": jnp.zeros((batch_size,), jnp.float32)}
+
+    def step(self, params, carry, obs):
+        action = obs["qpos"] * params["gain"] + params["bias"] + carry["t"][:, None]
+        return {"t": carry["t"] + 1}, action
+
+
+def test_run_groups_give_every_run_its_own_worlds_and_params():
+    from sim.controllers import RunGroups
+
+    n, steps = 3, 2
+    runs = [{"gain": jnp.float32(g), "bias": jnp.full((7,), b, jnp.float32)}
+            for g, b in [(1.0, 0.0), (2.0, 0.5), (-1.0, 3.0)]]
+    # group 0 holds runs 0 and 1 (stacked), group 1 run 2
+    groups = RunGroups([_Toy(), _Toy()], [2, 1], n)
+    params = [jax.tree.map(lambda *x: jnp.stack(x), runs[0], runs[1]),
+              jax.tree.map(lambda x: x[None], runs[2])]
+    qpos = jnp.arange(3 * n * 7, dtype=jnp.float32).reshape(3 * n, 7)
+    carry = groups.init(groups.batch_size)
+    with pytest.raises(ValueError, match="9 worlds"):
+        groups.init(4)
+    for _ in range(steps):
+        carry, action = jax.jit(groups.step)(params, carry, {"qpos": qpos, "qvel": qpos})
+    for r, p in enumerate(runs):  # run r alone on its block of worlds
+        toy, c = _Toy(), _Toy().init(n)
+        for _ in range(steps):
+            c, alone = toy.step(p, c, {"qpos": qpos[r * n:(r + 1) * n]})
+        np.testing.assert_array_equal(action[r * n:(r + 1) * n], alone)
