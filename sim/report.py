@@ -7,7 +7,11 @@ This module turns a list of them into
 
 * rows of success rate with a Wilson 95 % interval and n, per task, variant and hidden mode
   (`summarize`), printed as a rich table and written as JSON / CSV / a PNG bar chart;
-* the paper-style markdown table, every cell "rate [lo, hi] (n)" (`markdown_table`);
+* the paper-style markdown table, every cell "rate [lo, hi] (n)" (`markdown_table`), the
+  per-seed spread of each cell (`seed_spread`), and the paper's real-robot table beside the
+  simulated cells (`paper_markdown`, numbers from sim.paper);
+* for a sweep (sim.sweep), success per variant against the swept value (`sweep_markdown`,
+  `sweep_figure`);
 * the Foam Stop figure: Fₓ of the end-effector wrench proxy over the episode, averaged per variant
   and height mode, against the demonstrations' mean, plus the final-second equilibrium error
   (`foam_force_figure`, `equilibrium_errors`), for the outcomes that carry an Fₓ trace.
@@ -22,7 +26,7 @@ import csv
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -32,6 +36,7 @@ from rich.console import Console
 from rich.table import Table
 
 from actjax.cli import UserError, entry_point
+from sim.paper import FOAM_STOP_FINDING, PAPER_TABLE, VARIANT_NAMES
 
 Z_95 = 1.959963984540054  # two-sided 95 % normal quantile
 ALL_MODES = "all"
@@ -88,6 +93,13 @@ class EvalOutcomes:
     def n(self) -> int:
         return len(self.modes)
 
+    def select(self, keep: np.ndarray) -> EvalOutcomes:
+        """The episodes where `keep` (N,) is True."""
+        keep = np.asarray(keep, bool)
+        return replace(
+            self, modes=self.modes[keep], success={k: v[keep] for k, v in self.success.items()},
+            force_x=None if self.force_x is None else self.force_x[keep])
+
     def save(self, path: str | Path) -> Path:
         """Write as .npz (arrays) with the scalar fields as a JSON string; no pickle."""
         path = Path(path)
@@ -97,7 +109,9 @@ class EvalOutcomes:
                 "metrics": sorted(self.success)}
         arrays = {"modes": self.modes, **{f"success__{k}": v for k, v in self.success.items()}}
         if self.force_x is not None:
-            arrays["force_x"] = self.force_x
+            # float16 on disk (3 significant digits of a force in N, half the bytes): a study's
+            # rollouts come back from a GPU machine in a few files of limited size
+            arrays["force_x"] = self.force_x.astype(np.float16)
         np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
         return path
 
@@ -189,11 +203,14 @@ def rich_table(rows: Sequence[Row], title: str = "Success rate (Wilson 95 % inte
     return table
 
 
-def markdown_table(rows: Sequence[Row], metric: str = "success") -> str:
+def markdown_table(rows: Sequence[Row], metric: str = "success", *, cell=Row.cell,
+                   note: str = "Cells: success rate [Wilson 95 % interval] (number of evaluation "
+                               "episodes).") -> str:
     """Paper-style table: one row per variant, one column per (task, mode [, metric]).
 
     Tasks with their own success metrics (plug insertion's 1-attempt and ≤2-attempt success) get
-    one column per such metric; the others show `metric`.
+    one column per such metric; the others show `metric`. `rows`: anything with task, variant,
+    mode and metric (Row, SeedSpread); `cell(row)` writes a cell, `note` the line under the table.
     """
     variants = list(dict.fromkeys(r.variant for r in rows))
     # A task with its own metrics (plug insertion's 1-attempt / <=2-attempt) shows those instead.
@@ -206,7 +223,7 @@ def markdown_table(rows: Sequence[Row], metric: str = "success") -> str:
         col = (r.task, r.mode, r.metric)
         if col not in columns and r.metric in shown[r.task]:
             columns.append(col)
-    cells = {(r.variant, r.task, r.mode, r.metric): r.cell() for r in rows}
+    cells = {(r.variant, r.task, r.mode, r.metric): cell(r) for r in rows}
 
     def head(task, mode, m):
         label = task if mode == ALL_MODES or len({c[1] for c in columns if c[0] == task}) == 1 \
@@ -220,8 +237,171 @@ def markdown_table(rows: Sequence[Row], metric: str = "success") -> str:
     for v in variants:
         lines.append(f"| {v} | " + " | ".join(cells.get((v, *c), "—") for c in columns) + " |")
     lines.append("")
-    lines.append("Cells: success rate [Wilson 95 % interval] (number of evaluation episodes).")
+    lines.append(note)
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ seeds, paper
+
+
+@dataclass(frozen=True)
+class SeedSpread:
+    """One cell's success rate per training seed (each seed's own evaluation episodes)."""
+
+    task: str
+    variant: str
+    mode: str
+    metric: str
+    seeds: tuple[int | None, ...]
+    rates: tuple[float, ...]
+    ns: tuple[int, ...]
+
+    @property
+    def sd(self) -> float:
+        """Sample standard deviation of the per-seed rates (0 for one seed)."""
+        return float(np.std(self.rates, ddof=1)) if len(self.rates) > 1 else 0.0
+
+    def cell(self) -> str:
+        """Per-seed rates in seed order, then their sd: "55 / 62 / 70 % (sd 7.5)"."""
+        rates = " / ".join(f"{100 * r:.0f}" for r in self.rates)
+        return f"{rates} % (sd {100 * self.sd:.1f})"
+
+
+def seed_spread(outcomes: Sequence[EvalOutcomes]) -> list[SeedSpread]:
+    """Per (task, variant, mode, metric): the success rate of every training seed on its own, in
+    seed order (what `summarize` pools)."""
+    by_seed: dict[tuple[str, str], list[EvalOutcomes]] = {}
+    for r in outcomes:
+        by_seed.setdefault((r.task, r.variant), []).append(r)
+    out = []
+    for (task, variant), rs in by_seed.items():
+        rs = sorted(rs, key=lambda r: (r.train_seed is None, r.train_seed or 0))
+        per_seed = [{(row.mode, row.metric): row for row in summarize([r])} for r in rs]
+        for mode, metric in dict.fromkeys(k for rows in per_seed for k in rows):
+            cells = [rows[(mode, metric)] for rows in per_seed if (mode, metric) in rows]
+            if len(cells) == len(rs):
+                out.append(SeedSpread(task, variant, mode, metric, tuple(r.train_seed for r in rs),
+                                      tuple(c.rate for c in cells), tuple(c.n for c in cells)))
+    return out
+
+
+def _find_row(rows: Sequence[Row], task: str, variant: str, mode: str, metric: str) -> Row | None:
+    """The row of a cell; a task of one hidden mode has no pooled "all" row: its one mode is it."""
+    for r in rows:
+        if (r.task, r.variant, r.mode, r.metric) == (task, variant, mode, metric):
+            return r
+    if mode == ALL_MODES:
+        same = [r for r in rows if (r.task, r.variant, r.metric) == (task, variant, metric)]
+        if len(same) == 1:
+            return same[0]
+    return None
+
+
+def paper_cells(rows: Sequence[Row]) -> list[dict]:
+    """The paper's table beside the simulated cells it compares with: one dict per (column,
+    variant) with both as rate, Wilson interval and n (sim: None where not evaluated)."""
+    out = []
+    for col in PAPER_TABLE:
+        for variant in VARIANT_NAMES:
+            k = col.successes(variant)
+            lo, hi = wilson_interval(k, col.n)
+            sim_row = _find_row(rows, col.task, variant, col.mode, col.metric)
+            out.append({"column": col.title, "task": col.task, "mode": col.mode,
+                        "metric": col.metric, "variant": variant,
+                        "paper": Row(col.task, variant, col.mode, col.metric, k, col.n, k / col.n,
+                                     lo, hi).__dict__,
+                        "sim": sim_row.__dict__ if sim_row else None})
+    return out
+
+
+def paper_markdown(rows: Sequence[Row]) -> str:
+    """The paper's real-robot table and the simulation side by side: per variant a "sim" and a
+    "paper" line, the paper's columns; every cell rate [Wilson 95 %] (n)."""
+    cells = {(c["column"], c["variant"]): c for c in paper_cells(rows)}
+    lines = ["| variant | | " + " | ".join(c.title for c in PAPER_TABLE) + " |",
+             "|---|---|" + "---|" * len(PAPER_TABLE)]
+    for variant, name in VARIANT_NAMES.items():
+        sim_line = [Row(**cells[(c.title, variant)]["sim"]).cell() if cells[(c.title, variant)]["sim"]
+                    else "—" for c in PAPER_TABLE]
+        paper_line = [Row(**cells[(c.title, variant)]["paper"]).cell() for c in PAPER_TABLE]
+        lines.append(f"| {variant} | sim | " + " | ".join(sim_line) + " |")
+        lines.append(f"| ({name}) | paper | " + " | ".join(paper_line) + " |")
+    lines += ["", "Paper: real ALOHA Solo, the table's n per cell (Soft Bottle Press 10 per stiffness "
+              "mode, 20 overall; Plug Insertion 10; Board Wipe 20), intervals computed here from "
+              "rate × n. Foam Stop: " + FOAM_STOP_FINDING + "."]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ sweeps
+
+
+def sweep_rows(points: Sequence[tuple[str, Sequence[EvalOutcomes]]], metric: str = "success"
+               ) -> list[tuple[str, Row]]:
+    """(value label, pooled row) per swept value, task and variant: success over every mode."""
+    out = []
+    for label, outcomes in points:
+        rows = summarize(outcomes)
+        for task, variant in dict.fromkeys((r.task, r.variant) for r in rows):
+            row = _find_row(rows, task, variant, ALL_MODES, metric)
+            if row is not None:
+                out.append((label, row))
+    return out
+
+
+def sweep_markdown(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]]) -> str:
+    """Per task: one row per variant, one column per swept value of `field`."""
+    rows = sweep_rows(points)
+    labels = [label for label, _ in points]
+    lines = []
+    for task in dict.fromkeys(r.task for _, r in rows):
+        cells = {(label, r.variant): r.cell() for label, r in rows if r.task == task}
+        variants = list(dict.fromkeys(r.variant for _, r in rows if r.task == task))
+        lines += [f"**{task}**, success over every hidden mode, against {field}:", "",
+                  "| variant | " + " | ".join(f"{field}={v}" for v in labels) + " |",
+                  "|---|" + "---|" * len(labels)]
+        lines += [f"| {v} | " + " | ".join(cells.get((label, v), "—") for label in labels) + " |"
+                  for v in variants]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]],
+                 path: str | Path) -> Path:
+    """Success (Wilson 95 % bars) per variant against the swept value, one panel per task."""
+    plt = pyplot()
+    rows = sweep_rows(points)
+    labels = [label for label, _ in points]
+    tasks = list(dict.fromkeys(r.task for _, r in rows))
+    if not tasks:
+        raise ValueError(f"no evaluated runs to plot for the sweep over {field}")
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        variants = list(dict.fromkeys(r.variant for _, r in rows if r.task == task))
+        for j, v in enumerate(variants):
+            by = {label: r for label, r in rows if r.task == task and r.variant == v}
+            xs = [i + (j - (len(variants) - 1) / 2) * 0.06 for i, lab in enumerate(labels) if lab in by]
+            rs = [by[lab] for lab in labels if lab in by]
+            rate = np.array([r.rate for r in rs]) * 100
+            err = np.array([[r.rate - r.lo for r in rs], [r.hi - r.rate for r in rs]]) * 100
+            ax.errorbar(xs, rate, yerr=err, marker="o", capsize=3, label=v)
+        ax.set_xticks(range(len(labels)), labels)
+        ax.set_xlabel(field)
+        ax.set_ylim(-2, 102)
+        ax.set_title(task)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success [%] (Wilson 95 %)")
+    axes[0][-1].legend(fontsize=8)
+    return _save(plt, fig, path)
+
+
+def _save(plt, fig, path: str | Path) -> Path:
+    """Lay out, write (120 dpi PNG, folders made) and close a figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def pyplot():
@@ -259,12 +439,7 @@ def bar_chart(rows: Sequence[Row], path: str | Path, metric: str = "success") ->
     ax.set_ylim(0, 105)
     ax.set_title("Success rate, Wilson 95 % intervals")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 # ------------------------------------------------------------------------------ Foam Stop force
@@ -367,35 +542,53 @@ def foam_force_figure(outcomes: Sequence[EvalOutcomes], demo_fx: Mapping[str, Se
     axes[0][0].set_ylabel("end-effector $F_x$ proxy [N]")
     axes[0][-1].legend(fontsize=7)
     fig.suptitle("Foam Stop: force equilibrium (shaded: final second)")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
                  demo_fx: Mapping[str, Sequence[np.ndarray]] | None = None,
-                 print_tables: bool = True, **json_extra) -> dict[str, Path]:
+                 print_tables: bool = True, preamble: str = "", paper: bool = False,
+                 sections: Sequence[str] = (), **json_extra) -> dict[str, Path]:
     """Everything for a list of evaluations into `out_dir`: success.{json,csv,png}, results.md and,
-    when Foam Stop outcomes and demonstrations are given, foam_force.png + equilibrium rows."""
+    when Foam Stop outcomes and demonstrations are given, foam_force.png + equilibrium rows.
+
+    `preamble` goes under the title (settings, commit, versions); with several training seeds a
+    per-seed spread table follows the pooled one; `paper`: the paper's real-robot table beside
+    the simulated cells (sim.paper); `sections`: markdown appended at the end (e.g. sweeps)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(outcomes)
+    spreads = seed_spread(outcomes)
     files = {"json": out / "success.json", "csv": out / "success.csv",
              "png": out / "success.png", "md": out / "results.md"}
-    md = ["# Evaluation results", "", markdown_table(rows)]
+    md = ["# Evaluation results", ""] + ([preamble, ""] if preamble else []) + [markdown_table(rows)]
+    if any(len(sp.rates) > 1 for sp in spreads):
+        md += ["", "## Per-seed spread", "",
+               markdown_table(spreads, cell=SeedSpread.cell,
+                              note="Cells: success rate of each training seed on its own evaluation "
+                                   "episodes, in seed order, and their sample standard deviation.")]
+    if paper:
+        md += ["", "## Beside the paper (real ALOHA Solo)", "", paper_markdown(rows)]
+        json_extra["paper"] = paper_cells(rows)
     eq_rows: list[EquilibriumRow] = []
     # sim.eval records Fₓ for the tasks that report the force equilibrium (Foam Stop)
     foam = [r for r in outcomes if r.force_x is not None]
     if foam and demo_fx:
-        eq_rows = equilibrium_errors(foam, demo_fx)
+        # a mode the demonstrations never drew (few demos) has nothing to compare with
+        lacking = sorted({m for r in foam for m in r.modes} - {m for m, v in demo_fx.items() if len(v)})
+        foam = [r.select(~np.isin(r.modes, lacking)) for r in foam]
+        if lacking:
+            md += ["", f"(Foam Stop equilibrium: no demonstrations of mode(s) {', '.join(lacking)}; "
+                       "their episodes are left out of the figure and the table below.)"]
+    if foam and demo_fx and any(r.n for r in foam):
+        eq_rows = equilibrium_errors([r for r in foam if r.n], demo_fx)
         files["foam_png"] = foam_force_figure(foam, demo_fx, out / "foam_force.png")
         md += ["", "## Foam Stop: final-second Fₓ equilibrium", "", equilibrium_markdown(eq_rows),
                "", "![Foam Stop force](foam_force.png)"]
     md += ["", "![Success rates](success.png)", ""]
-    rows_to_json(rows, files["json"], equilibrium=[r.__dict__ for r in eq_rows], **json_extra)
+    md += [m for section in sections for m in (section, "")]
+    rows_to_json(rows, files["json"], equilibrium=[r.__dict__ for r in eq_rows],
+                 per_seed=[{**sp.__dict__, "sd": sp.sd} for sp in spreads], **json_extra)
     rows_to_csv(rows, files["csv"])
     bar_chart(rows, files["png"])
     files["md"].write_text("\n".join(md))

@@ -6,11 +6,17 @@ import json
 import numpy as np
 import pytest
 
+from sim.paper import PAPER_TABLE
 from sim.report import (
     EvalOutcomes,
     equilibrium_errors,
     markdown_table,
+    paper_cells,
+    paper_markdown,
+    seed_spread,
     summarize,
+    sweep_figure,
+    sweep_markdown,
     wilson_interval,
     write_report,
 )
@@ -139,3 +145,70 @@ def test_report_cli_names_a_missing_rollouts_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no rollouts file" in err and "gone.npz" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_per_seed_spread_of_each_cell(tmp_path):
+    rolls = [_bottle("act", 8, 2, seed=0), _bottle("act", 6, 4, seed=1), _bottle("act", 7, 3, seed=2)]
+    by = {(sp.variant, sp.mode): sp for sp in seed_spread(rolls)}
+    soft = by[("act", "soft")]
+    assert soft.seeds == (0, 1, 2) and soft.rates == (0.8, 0.6, 0.7) and soft.ns == (10, 10, 10)
+    assert soft.sd == pytest.approx(0.1) and soft.cell() == "80 / 60 / 70 % (sd 10.0)"
+    assert by[("act", "all")].rates == (0.5, 0.5, 0.5)
+    md = write_report(rolls, tmp_path, print_tables=False, preamble="Code: commit abc",
+                      sections=["## Sweep: x"])["md"].read_text()
+    assert "## Per-seed spread" in md and "80 / 60 / 70 % (sd 10.0)" in md
+    assert md.index("Code: commit abc") < md.index("| variant |") and md.rstrip().endswith("## Sweep: x")
+    assert json.loads((tmp_path / "success.json").read_text())["per_seed"][0]["rates"] == [0.8, 0.6, 0.7]
+
+
+def test_paper_table_beside_the_simulated_cells():
+    n = 10
+    plug = EvalOutcomes("plug_insert", "act_tau", np.array(["lean_back", "lean_forward"] * (n // 2)),
+                        {"success": np.arange(n) < 7, "success_1attempt": np.arange(n) < 4,
+                         "success_2attempt": np.arange(n) < 7})
+    rows = summarize([plug, _bottle("act", 8, 2)])
+    cells = {(c["column"], c["variant"]): c for c in paper_cells(rows)}
+    low = cells[("Soft Bottle Press, Low-Stiffness", "act")]
+    assert (low["paper"]["k"], low["paper"]["n"]) == (10, 10)  # the paper's 100 % of n = 10
+    assert (low["sim"]["k"], low["sim"]["n"], low["sim"]["mode"]) == (8, 10, "soft")
+    one_step = cells[("Plug Insertion, 1-Step", "act_tau")]
+    assert one_step["sim"]["metric"] == "success_1attempt" and one_step["sim"]["k"] == 4
+    assert cells[("Board Wipe, Overall", "act")]["sim"] is None  # not evaluated here
+    md = paper_markdown(rows)
+    lines = {line.split("|")[1].strip() + line.split("|")[2].strip(): line for line in md.splitlines()[2:10]}
+    assert "50% [30, 70] (20)" in lines["(Base ACT)paper"]  # bottle overall, 10 + 0 of 20
+    assert "80% [49, 94] (10)" in lines["actsim"]  # the simulated soft-bottle cell
+    assert "95% [76, 99] (20)" in lines["(ACT-o + Torque)paper"]  # board wipe, 19 of 20
+    assert len(md.splitlines()[0].split("|")) == len(PAPER_TABLE) + 4
+
+
+def test_sweep_table_and_figure_against_the_swept_value(tmp_path):
+    points = [("400", [_bottle("act", 2, 0), _bottle("act_o_tau", 5, 5)]),
+              ("800", [_bottle("act", 6, 2), _bottle("act_o_tau", 9, 9)])]
+    md = sweep_markdown("servo.position_p_gain", points)
+    header = [line for line in md.splitlines() if line.startswith("| variant")][0]
+    assert header == "| variant | servo.position_p_gain=400 | servo.position_p_gain=800 |"
+    act = [line for line in md.splitlines() if line.startswith("| act |")][0]
+    assert "10% [3, 30] (20)" in act and "40% [22, 61] (20)" in act
+    png = sweep_figure("servo.position_p_gain", points, tmp_path / "sweep.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_force_traces_are_kept_in_half_precision(tmp_path):
+    fx = np.linspace(-3.0, 40.0, 2 * 300).reshape(2, 300)
+    r = EvalOutcomes("foam_stop", "act", np.array(["h4", "h6"]), {"success": np.array([True, False])},
+                     force_x=fx)
+    path = r.save(tmp_path / "r.npz")
+    with np.load(path) as z:
+        assert z["force_x"].dtype == np.float16
+    back = EvalOutcomes.load(path)
+    assert back.force_x.dtype == np.float32
+    np.testing.assert_allclose(back.force_x, fx, rtol=1e-3, atol=1e-3)
+
+
+def test_foam_episodes_of_a_mode_without_demos_are_left_out(tmp_path):
+    files = write_report([_foam("act", 1.0)], tmp_path, print_tables=False,
+                         demo_fx={"h4": [np.ones(60)], "h6": [np.ones(60)]})
+    md = files["md"].read_text()
+    assert "no demonstrations of mode(s) h8" in md and "foam_png" in files
+    assert {r["mode"] for r in json.loads(files["json"].read_text())["equilibrium"]} == {"h4", "h6"}
