@@ -1,38 +1,56 @@
 """The study in simulation: `python -m sim.experiment --tasks ... --variants ... --seeds ...`.
 
 For every task: record demonstrations with the scripted teleoperator if the dataset is missing
-(`python -m sim.record`); train every (variant, seed) of the task, grouped into jobs that train as
-one vmapped program (actjax.job): all seeds of a variant, together with the variant of the same
-parameter shapes (act with act_o, act_tau with act_o_tau), over the task's dataset; evaluate each
-finished run in one batched MJX program (`sim.eval`), unless an earlier invocation already saved
-its rollouts with the same seeds and episode count; then write into one results folder:
+(sim.record, in this process); train every (variant, seed) of the task, grouped into jobs that
+train as one vmapped program (actjax.job): all seeds of a variant, together with the variant of
+the same parameter shapes (act with act_o, act_tau with act_o_tau), over the task's dataset;
+evaluate all the task's finished runs in ONE batched MJX program (sim.eval.evaluate_runs: the
+physics compiles once per task, the policies ride in it stacked per parameter shape), unless an
+earlier invocation already saved their rollouts; then write into one results folder:
 
-    results.md            the paper-style table, every cell "rate [lo, hi] (n)", + Foam Stop table
+    results.md            the table, every cell "rate [lo, hi] (n)"; per-seed spread; the paper's
+                          real-robot table beside it; Foam Stop equilibrium; sweeps; commit and
+                          versions
     success.{json,csv,png} per task / variant / hidden mode, Wilson 95 % intervals
     foam_force.png        Foam Stop Fₓ over the episode per variant and height mode vs demos
-    rollouts/*.npz        per-episode outcomes, one file as each run is evaluated
+    sweep_<field>.png     success per variant against each swept value (--sweep)
+    rollouts/*.npz        per-episode outcomes, one file per run as its task is evaluated
                           (rebuild the report: python -m sim.report)
     runs/                 the training runs
-    experiment.json       settings, commands, jobs, timings, per chunk
+    sweeps/<field>-<value>/  one such folder (results.md, rollouts/, runs/) per swept value
+    experiment.json       settings, provenance (commit, versions, device), work and timings, per chunk
+
+Settings (sim.sweep): `--task-set FIELD=VALUE` changes the task configs of the whole study (e.g.
+`servo=xm_motor`), `--config-set FIELD=VALUE` the training configs (e.g. `model.hidden_dim=512`),
+`--sweep FIELD=V1,V2,...` adds one study point per value (its own datasets, runs and evaluations)
+for `--sweep-tasks` x `--sweep-variants`: a task-config field (`servo.position_p_gain=400,800,1600`,
+`servo.current_noise=x0,x1,x3`, `servo.latency_ticks=0,1`, `stiffness=1500,3000,6000`) or
+`demos=20,50,100`. A value that gives the base study's settings is the base study's point.
 
 Chunks (`--chunk-minutes`, default 10): one invocation works for at most that long, so the study
 fits one GPU lease after another. Training stops at the limit with a checkpoint of every run;
 recording and an evaluation start only when their estimate (from earlier chunks, else a default)
-fits the time left. At the end the invocation writes the report of what is finished and prints the
-command for the next chunk (the same command with `--out`); run it until it says the study is
-complete. A chunk cut off from outside resumes the same way: finished runs are neither retrained
-nor re-evaluated, and an interrupted job continues from its runs' last checkpoints.
-
-Recording runs as a subprocess (with its own progress bar); training and evaluation run in-process,
-so that all seeds of one configuration share one compiled program.
+fits the time left. With `--whole-tasks` (for machines whose checkpoints are lost after a chunk,
+such as a GPU lease: bench/gpu_suite.sh study) a task's recording, training and evaluation start
+only together, when all of it fits; what comes back is then its rollouts, metrics and report, and
+a later chunk never needs its checkpoints. At the end the invocation writes the report of what is
+finished and prints the command for the next chunk (the same command with `--out`); run it until
+it says the study is complete. A chunk cut off from outside resumes the same way: evaluated runs
+are neither retrained nor re-evaluated (their rollouts record the steps they were trained for),
+and an interrupted job continues from its runs' last checkpoints.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.metadata
 import json
+import math
+import os
 import platform
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -40,16 +58,25 @@ import zipfile
 from pathlib import Path
 from typing import Literal
 
+import jax
+import numpy as np
 import tyro
 from rich.console import Console
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
-from actjax.cli import entry_point
+from actjax.cli import UserError, entry_point
 from actjax.config import Variant, get_config
 from actjax.dataset import EpisodeStore
 from actjax.train import RunOptions, train_runs
 from sim import eval as sim_eval
-from sim.report import EvalOutcomes, write_report
+from sim import record as sim_record
+from sim import sweep as sim_sweep
+from sim.report import (
+    EvalOutcomes,
+    sweep_figure,
+    sweep_markdown,
+    write_report,
+)
 from sim.seeds import check_record_seed
 from sim.tasks import TASKS, TaskName
 from sim.wrench import demo_force_x
@@ -59,13 +86,32 @@ _STARTED = time.time()
 
 VARIANTS = tuple(v.value for v in Variant)
 VariantName = Literal[VARIANTS]
-# Without a measurement from an earlier chunk: what recording a dataset and evaluating one run may
-# take (compile included), and the least time left worth starting a training job in (its compile).
-DEFAULT_RECORD_S = 300.0
-DEFAULT_EVAL_S = 180.0
+# Without a measurement from an earlier chunk, what a piece of work may take, compile included.
+# CPU: the 2-core machine (bench/RESULTS.md: an MJX program compiles in 40-70 s there, 50 episodes
+# of one task record in minutes). GPU (H100, bench/RESULTS.md): an MJX step compiles in 17-23 s
+# (recording: its program plus 50 worlds x 300 steps), the evaluation program in 38-41 s and runs
+# 4096 Foam Stop episodes in 4 s; a training job of the small state-only model compiles its step
+# in seconds and runs 3000 steps of R <= 12 runs in about a minute (not yet measured: a guess, which
+# the first chunk's measurement replaces).
+DEFAULT_S = {"cpu": {"record": 300.0, "train": 900.0, "eval": 600.0},
+             "gpu": {"record": 60.0, "train": 60.0, "eval": 90.0}}
+# The least time left worth starting a training job in (its compile).
 MIN_TRAIN_S = 90.0
 # Kept free at the end of a chunk: the last checkpoints and the report.
 END_MARGIN_S = 30.0
+# --episodes-per-mode: the modes are drawn at random per episode; with 1.25x the expected need a
+# mode falls short with probability < 1e-4 at 200 per mode (results.md names any that did).
+MODE_MARGIN = 1.25
+
+
+# Compiled evaluation programs and task objects (whose recording programs sim.record caches), kept
+# for the process: chunks run from Python one after another (tests) compile each program once.
+_PROGRAMS = sim_eval.ProgramCache()
+_TASK_OBJECTS: dict = {}
+
+
+class ExperimentError(UserError, ValueError):
+    """A study that cannot run as asked (a dataset recorded with other physics, ...)."""
 
 
 @dataclasses.dataclass
@@ -82,43 +128,78 @@ class Args:
     """Root seed of the recording (must stay below 2**20; evaluation seeds start there)."""
     episodes: int = 50
     """Evaluation episodes per checkpoint."""
+    episodes_per_mode: int | None = None
+    """At least this many evaluation episodes per hidden mode and run: each task then evaluates
+    1.25 × this × its number of modes episodes (instead of --episodes)."""
     eval_seed: int = 0
     steps: int | None = None
     """Training steps (default: the config's)."""
     batch_size: int | None = None
     data_root: str = "data/sim"
-    """Where recorded datasets live: <data_root>/<task>-<demos>eps-seed<record_seed>."""
+    """Where recorded datasets live: <data_root>/<task>-<demos>eps-seed<record_seed>[-<physics>]."""
     out: str | None = None
     """Results folder (default results/<timestamp>)."""
     chunk_minutes: float = 10.0
     """Work for at most this long, then print the command for the next chunk (0: no limit)."""
+    whole_tasks: bool = False
+    """Start a task's recording, training and evaluation only when all of it fits the time left
+    (checkpoints are not kept between chunks, e.g. on a GPU lease)."""
+    task_set: tuple[str, ...] = ()
+    """FIELD=VALUE settings of every task config (sim.sweep), e.g. servo=xm_motor."""
+    config_set: tuple[str, ...] = ()
+    """FIELD=VALUE settings of every training config, e.g. model.hidden_dim=512 train.lr=1e-4."""
+    sweep: tuple[str, ...] = ()
+    """FIELD=V1,V2,...: one study point per value, e.g. servo.position_p_gain=400,800,1600,
+    servo.current_noise=x0,x1,x3, servo.latency_ticks=0,1, demos=20,50,100 (sim.sweep)."""
+    sweep_tasks: tuple[TaskName, ...] | None = None
+    """Tasks of the swept points (default: --tasks)."""
+    sweep_variants: tuple[VariantName, ...] = ("act", "act_o", "act_o_tau")
+    eval_worlds: int | None = None
+    """Most worlds one evaluation call steps (default: 64 on a CPU, 4096 on a GPU)."""
 
 
-def dataset_path(args: Args, task: str) -> Path:
-    return Path(args.data_root) / f"{task}-{args.demos}eps-seed{args.record_seed}"
+def dataset_path(args: Args, task: str, demos: int | None = None, config=None) -> Path:
+    """A task's dataset: the default physics keep the plain name, other task configs get a short
+    digest of theirs (each swept value is recorded anew)."""
+    name = f"{task}-{args.demos if demos is None else demos}eps-seed{args.record_seed}"
+    if config is not None and config != TASKS[task].default_config():
+        name += "-" + hashlib.sha1(sim_record.task_config_json(config).encode()).hexdigest()[:10]
+    return Path(args.data_root) / name
 
 
 def run_path(out: Path, task: str, variant: str, seed: int) -> Path:
     return out / "runs" / f"{task}_{variant}-seed{seed}"
 
 
-def _run(cmd: list[str], log: list[dict]) -> None:
-    Console(stderr=True).print(f"[bold cyan]$ {' '.join(cmd)}")
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd)
-    log.append({"cmd": " ".join(cmd), "seconds": round(time.perf_counter() - t0, 1),
-                "returncode": proc.returncode})
-    if proc.returncode != 0:
-        raise SystemExit(f"command failed with exit code {proc.returncode}: {' '.join(cmd)}")
+def rollouts_path(out: Path, task: str, variant: str, seed: int) -> Path:
+    return out / "rollouts" / f"{task}-{variant}-seed{seed}.npz"
 
 
-def dataset_ready(path: Path, episodes: int) -> bool:
+def dataset_ready(path: Path, episodes: int, config=None) -> bool:
+    """The dataset holds `episodes` demonstrations (recorded with the task config `config`, when
+    given). False for a missing one, or for this study's own recording cut off before its end
+    (which the study then records again); a folder that is no such dataset is refused, so that
+    nothing of the user's is overwritten."""
     if not path.exists():
         return False
     try:
-        return len(EpisodeStore.open(path)) >= episodes
-    except Exception:
-        return False
+        store = EpisodeStore.open(path)
+    except Exception as err:
+        raise ExperimentError(f"{path} is in the way of this study's dataset but is not a readable "
+                              f"dataset ({err}); move it away or pass another --data-root") from None
+    recorded = sim_record.recorded_task_config(store.meta)
+    if config is not None and recorded is not None and recorded != sim_record.task_config_json(config):
+        raise ExperimentError(
+            f"dataset {path} was recorded with another task config than this study's (the "
+            "physics changed since, or --task-set differs); delete it to record it again, or "
+            "pass another --data-root")
+    if len(store) >= episodes:
+        return True
+    if recorded is None:
+        raise ExperimentError(f"dataset {path} holds {len(store)} of the {episodes} "
+                              "demonstrations this study needs and was not recorded by sim.record; "
+                              "move it away or pass another --data-root")
+    return False
 
 
 def latest_step(run: Path) -> int:
@@ -134,21 +215,27 @@ def run_finished(run: Path, steps: int) -> bool:
 
 
 def saved_rollouts(path: Path, run: Path, task: str, variant: str, seed: int, eval_seed: int,
-                   episodes: int):
+                   episodes: int, steps: int | None = None):
     """The rollouts an earlier invocation saved for this run, or None when they no longer describe
-    it: another task, variant, seed or episode count, or written before the run's last checkpoint
-    (the run was trained further since)."""
+    it: another task, variant, seed or episode count, a run trained for fewer than `steps`, or
+    written before the run's last checkpoint (the run was trained further since). Rollouts stand
+    without the run's checkpoints (a GPU chunk brings back no checkpoints)."""
     if not path.exists():
         return None
     try:
         roll = EvalOutcomes.load(path)
     except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # damaged or foreign: evaluate again
         return None
-    checkpoints = [f.stat().st_mtime for f in (run / "checkpoints").rglob("*") if f.is_file()]
-    if not checkpoints or path.stat().st_mtime < max(checkpoints):
-        return None
     if (roll.task, roll.variant, roll.train_seed, roll.eval_seed, roll.n) != (
             task, variant, seed, eval_seed, episodes):
+        return None
+    checkpoints = [f.stat().st_mtime for f in (run / "checkpoints").rglob("*") if f.is_file()]
+    if checkpoints and path.stat().st_mtime < max(checkpoints):
+        return None
+    trained = roll.extra.get("trained_steps")
+    if steps is not None and (trained if trained is not None else latest_step(run)) < steps:
+        return None
+    if trained is None and not checkpoints:  # older rollouts name no steps: the run must
         return None
     return roll
 
@@ -174,14 +261,20 @@ class TrainJob:
     start: int
 
 
-def plan_training(args: Args, out: Path, task: str, steps: int) -> list[TrainJob]:
-    """The unfinished runs of `task` as jobs: one per same-shape group (and per resume step, since
-    a job's runs advance together; after a cut-off chunk they normally agree)."""
+def plan_training(args: Args, out: Path, task: str, steps: int, runs=None,
+                  variants=None) -> list[TrainJob]:
+    """The unfinished runs of `task` (of `runs`, default every variant × seed) as jobs: one per
+    same-shape group (and per resume step, since a job's runs advance together; after a cut-off
+    chunk they normally agree)."""
+    variants = tuple(variants or args.variants)
+    wanted = set(runs) if runs is not None else {(v, s) for v in variants for s in args.seeds}
     jobs = []
-    for group in same_shape_groups(args.variants):
+    for group in same_shape_groups(variants):
         by_start: dict[int, list[tuple[str, int]]] = {}
         for variant in group:
             for seed in args.seeds:
+                if (variant, seed) not in wanted:
+                    continue
                 step = latest_step(run_path(out, task, variant, seed))
                 if step < steps:
                     by_start.setdefault(step, []).append((variant, seed))
@@ -205,10 +298,10 @@ class ChunkClock:
 
 def estimate(history: list[dict], kind: str, task: str, default: float, **match) -> float:
     """The longest time this kind of work (with the `match` fields) took for `task` before, else
-    `default`."""
-    seen = [e["seconds"] for e in history if e.get("kind") == kind and e.get("task") == task
-            and all(e.get(k) == v for k, v in match.items())]
-    return max(seen, default=default)
+    for any task, else `default`."""
+    seen = [e for e in history if e.get("kind") == kind and all(e.get(k) == v for k, v in match.items())]
+    own = [e["seconds"] for e in seen if e.get("task") == task]
+    return max(own or [e["seconds"] for e in seen] or [default])
 
 
 def next_command(argv: list[str], out: Path) -> str:
@@ -220,10 +313,129 @@ def next_command(argv: list[str], out: Path) -> str:
 
 
 def run_config(args: Args, task: str, variant: str, seed: int, data: Path):
-    config = get_config(f"{task}_{variant}")
+    config = sim_sweep.run_config(get_config(f"{task}_{variant}"),
+                                  [sim_sweep.split_assignment(a, "--config-set") for a in args.config_set])
     train = dataclasses.replace(config.train, seed=seed, steps=args.steps or config.train.steps,
                                 batch_size=args.batch_size or config.train.batch_size)
     return dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(data)), train=train)
+
+
+def episodes_for(args: Args, task) -> int:
+    """Evaluation episodes per run of `task` (an object: its hidden modes count)."""
+    if args.episodes_per_mode is None:
+        return args.episodes
+    return math.ceil(MODE_MARGIN * args.episodes_per_mode * len(task.mode_names))
+
+
+# ------------------------------------------------------------------------------ study points
+
+
+@dataclasses.dataclass
+class Point:
+    """One setting of the study: the base (`label` "") or one swept value, in its own folder."""
+
+    label: str  # "" or "FIELD=VALUE"
+    folder: Path
+    demos: int
+    tasks: list[str]
+    variants: list[str]
+    configs: dict[str, object]  # task -> its TaskConfig here
+    force_x: bool  # keep the Fₓ traces in its rollouts (the base study's Foam Stop figure)
+
+
+def study_points(args: Args, out: Path) -> tuple[Point, list[tuple[sim_sweep.Sweep, list[tuple[str, Point]]]]]:
+    """The base point and, per --sweep, (value label, point) in the order given; every setting is
+    checked here, before any work."""
+    task_set = [sim_sweep.split_assignment(a, "--task-set") for a in args.task_set]
+    sweep_tasks = list(args.sweep_tasks or args.tasks)
+    all_tasks = list(dict.fromkeys([*args.tasks, *(sweep_tasks if args.sweep else [])]))
+    base_configs = {t: sim_sweep.task_config(t, task_set) for t in all_tasks}
+    for a in args.config_set:  # refuse a bad --config-set before any work
+        sim_sweep.run_config(get_config(f"{args.tasks[0]}_{args.variants[0]}"),
+                             [sim_sweep.split_assignment(a, "--config-set")])
+    base = Point("", out, args.demos, list(args.tasks), list(args.variants),
+                 {t: base_configs[t] for t in args.tasks}, force_x=True)
+    sweeps = []
+    for text in args.sweep:
+        sweep = sim_sweep.Sweep.parse(text)
+        sweep.check(sweep_tasks, base_configs)
+        series = []
+        for value in sweep.values:
+            demos = int(value) if sweep.field == "demos" else args.demos
+            configs = {t: base_configs[t] if sweep.is_study_field
+                       else sim_sweep.task_config(t, [(sweep.field, value)], base_configs[t])
+                       for t in sweep_tasks}
+            if demos == args.demos and all(configs[t] == base_configs[t] for t in sweep_tasks):
+                point = Point(f"{sweep.field}={value}", out, demos, sweep_tasks,
+                              list(args.sweep_variants), configs, force_x=True)
+            else:
+                point = Point(f"{sweep.field}={value}", out / "sweeps" / sweep.slug(value), demos,
+                              sweep_tasks, list(args.sweep_variants), configs, force_x=False)
+            series.append((value, point))
+        sweeps.append((sweep, series))
+    return base, sweeps
+
+
+# ------------------------------------------------------------------------------ provenance
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "numpy", "orbax-checkpoint"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def commit() -> str:
+    """The code's commit (with "+dirty" for uncommitted changes), from git, else $ACTJAX_COMMIT
+    (a machine that got a copy of the tree without .git, e.g. the GPU device machine)."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode == 0:
+            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--",
+                                    "actjax", "sim", "bench"], capture_output=True, text=True,
+                                   timeout=10).stdout.strip()
+            return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return os.environ.get("ACTJAX_COMMIT", "unknown (no git here; set ACTJAX_COMMIT)")
+
+
+def provenance() -> dict:
+    device = jax.devices()[0]
+    return {"commit": commit(), "versions": versions(), "backend": jax.default_backend(),
+            "device": f"{len(jax.devices())}x {getattr(device, 'device_kind', device.platform)}",
+            "machine": f"{platform.node()} {platform.machine()} {platform.processor()}".strip()}
+
+
+class CompileTally:
+    """XLA compilations (count, seconds) since the process started, from jax.monitoring's events:
+    the work log says how much of each piece of work was compiling."""
+
+    count = 0
+    seconds = 0.0
+    _listening = False
+
+    @classmethod
+    def listen(cls) -> None:
+        if not cls._listening:
+            jax.monitoring.register_event_duration_secs_listener(cls._event)
+            cls._listening = True
+
+    @classmethod
+    def _event(cls, name: str, secs: float, **_) -> None:
+        if name == "/jax/core/compile/backend_compile_duration":
+            cls.count += 1
+            cls.seconds += secs
+
+
+def backend_kind() -> str:
+    return "cpu" if jax.default_backend() == "cpu" else "gpu"
 
 
 # ------------------------------------------------------------------------------ the study
@@ -235,128 +447,229 @@ def main(argv: list[str] | None = None) -> Path:
     console = Console()
     check_record_seed(args.record_seed)
     out = Path(args.out or f"results/{time.strftime('%Y%m%d-%H%M%S')}")
+    base, sweeps = study_points(args, out)
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "experiment.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    meta.update(args=dataclasses.asdict(args),
-                machine=f"{platform.node()} {platform.machine()} {platform.processor()}".strip())
+    prov = provenance()
+    meta.update(args=dataclasses.asdict(args), provenance=prov, machine=prov["machine"])
     history: list[dict] = [w for c in meta.get("chunks", []) for w in c.get("work", [])]
-    chunk = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "minutes": args.chunk_minutes, "work": []}
+    chunk = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "minutes": args.chunk_minutes,
+             "provenance": prov, "command": next_command(argv, out), "work": []}
     meta.setdefault("chunks", []).append(chunk)
-    evaluations = {(e["task"], e["variant"], e["seed"]): e for e in meta.get("evaluations", [])}
+    evaluations = {(e.get("point", ""), e["task"], e["variant"], e["seed"]): e
+                   for e in meta.get("evaluations", [])}
+    defaults = DEFAULT_S[backend_kind()]
+    CompileTally.listen()
     # from the command line the process start counts; from Python, the call
-    programs = sim_eval.ProgramCache()  # every seed of a (task, variant) evaluates with one compile
-    compiled: set[tuple[str, str]] = set()
     clock = ChunkClock(args.chunk_minutes, _STARTED if argv_given is None else time.time())
 
     def save_meta():
         meta["evaluations"] = list(evaluations.values())
         meta_path.write_text(json.dumps(meta, indent=2))
 
-    def did(kind: str, task: str, t0: float, **info):
+    def did(kind: str, task: str, t0: float, tally: tuple, point: Point, **info):
         clock.worked = True
-        chunk["work"].append({"kind": kind, "task": task, "seconds": round(time.perf_counter() - t0, 1), **info})
+        chunk["work"].append({"kind": kind, "task": task, "point": point.label,
+                              "seconds": round(time.perf_counter() - t0, 1),
+                              "compiles": CompileTally.count - tally[0],
+                              "compile_s": round(CompileTally.seconds - tally[1], 1), **info})
         save_meta()
 
-    def steps_of(task: str, variants) -> int:
-        return args.steps or max(get_config(f"{task}_{v}").train.steps for v in variants)
+    def task_of(point: Point, task: str):
+        config = point.configs[task]
+        if (task, config) not in _TASK_OBJECTS:
+            _TASK_OBJECTS[(task, config)] = TASKS[task](config)
+        return _TASK_OBJECTS[(task, config)]
 
-    def rollouts_of(task: str, variant: str, seed: int):
-        run = run_path(out, task, variant, seed)
-        if not run_finished(run, steps_of(task, [variant])):
+    def data_of(point: Point, task: str) -> Path:
+        return dataset_path(args, task, point.demos, point.configs[task])
+
+    def steps_of(point: Point, task: str) -> int:
+        return max(run_config(args, task, v, 0, data_of(point, task)).train.steps
+                   for v in point.variants)
+
+    def rollouts_of(point: Point, task: str, variant: str, seed: int):
+        return saved_rollouts(rollouts_path(point.folder, task, variant, seed),
+                              run_path(point.folder, task, variant, seed), task, variant, seed,
+                              args.eval_seed, episodes_for(args, task_of(point, task)),
+                              steps_of(point, task))
+
+    def task_estimate(point: Point, task: str, record: bool, jobs: int) -> float:
+        known = history + chunk["work"]
+        whole = [e["seconds"] for e in known if e.get("kind") == "task" and e.get("task") == task]
+        if whole:
+            return max(whole)
+        return ((estimate(known, "record", task, defaults["record"]) if record else 0.0)
+                + jobs * estimate(known, "train", task, defaults["train"], full=True)
+                + estimate(known, "eval", task, defaults["eval"]))
+
+    def work_on(point: Point, task: str) -> str | None:
+        """This chunk's share of one task of one point; returns why it stopped, or None when the
+        task is done."""
+        where = f"{task}" + (f" ({point.label})" if point.label else "")
+        runs = [(v, s) for v in point.variants for s in args.seeds]
+        pending = [r for r in runs if rollouts_of(point, task, *r) is None]
+        if not pending:
             return None
-        return saved_rollouts(out / "rollouts" / f"{task}-{variant}-seed{seed}.npz", run, task, variant,
-                              seed, args.eval_seed, args.episodes)
-
-    def work_through() -> str | None:
-        """Do this chunk's share of the study; returns why it stopped early, or None when done."""
-        for task in args.tasks:
-            data = dataset_path(args, task)
-            if not dataset_ready(data, args.demos):
-                if not clock.fits(estimate(history, "record", task, DEFAULT_RECORD_S)):
-                    return f"recording {task} may not fit the {clock.left():.0f} s left"
-                t0, log = time.perf_counter(), []
-                _run([sys.executable, "-m", "sim.record", "--task", task, "--episodes",
-                      str(args.demos), "--seed", str(args.record_seed), "--out", str(data)], log)
-                did("record", task, t0, cmd=log[0]["cmd"])
-            steps = steps_of(task, args.variants)
-            for job in plan_training(args, out, task, steps):
-                if not clock.fits(MIN_TRAIN_S):
-                    return f"{clock.left():.0f} s left: too little to start training {task}"
-                configs = [run_config(args, task, v, s, data) for v, s in job.runs]
-                names = ", ".join(f"{v} seed {s}" for v, s in job.runs)
-                console.print(f"[bold cyan]{task}: training {names} in one program"
-                              + (f" from step {job.start}" if job.start else ""))
-                t0 = time.perf_counter()
-                train_runs(configs, [run_path(out, task, v, s) for v, s in job.runs], RunOptions(
-                    resume=job.start > 0, overwrite=job.start == 0, deadline=clock.deadline))
-                did("train", task, t0, runs=[list(r) for r in job.runs], start=job.start,
-                    reached=latest_step(run_path(out, task, *job.runs[0])), steps=steps)
-                if not all(run_finished(run_path(out, task, v, s), steps) for v, s in job.runs):
-                    return "the time limit stopped training"
-            for variant in args.variants:
-                for seed in args.seeds:
-                    if rollouts_of(task, variant, seed) is not None:
-                        continue
-                    # the first evaluation of a variant in this process compiles its program
-                    compiles = (task, variant) not in compiled
-                    known = history + chunk["work"]
-                    upper = estimate(known, "eval", task, DEFAULT_EVAL_S)  # any evaluation's time
-                    if not clock.fits(estimate(known, "eval", task, upper, compiles=compiles)):
-                        return f"evaluating {task} {variant} may not fit the {clock.left():.0f} s left"
-                    run, t0 = run_path(out, task, variant, seed), time.perf_counter()
-                    res = sim_eval.evaluate_checkpoint(run, task=task, episodes=args.episodes,
-                                                       seed=args.eval_seed, programs=programs)
-                    roll = res.outcomes
-                    roll.train_seed = seed
-                    roll.save(out / "rollouts" / f"{task}-{variant}-seed{seed}.npz")
-                    evaluations[(task, variant, seed)] = {
-                        "task": task, "variant": variant, "seed": seed, "run": str(run),
-                        "success": float(roll.success["success"].mean()), "n": roll.n,
-                        "compile_s": round(res.seconds_compile, 1), "run_s": round(res.seconds_run, 1),
-                        "control_steps_per_s": round(res.steps_per_second)}
-                    compiled.add((task, variant))
-                    did("eval", task, t0, variant=variant, seed=seed, compiles=compiles)
+        task_obj, data, steps = task_of(point, task), data_of(point, task), steps_of(point, task)
+        episodes = episodes_for(args, task_obj)
+        need_record = not dataset_ready(data, point.demos, point.configs[task])
+        jobs = plan_training(args, point.folder, task, steps, runs=pending, variants=point.variants)
+        t_task, tally_task = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
+        started_clean = need_record or jobs  # this chunk does the task's work from its start
+        if args.whole_tasks:
+            need = task_estimate(point, task, need_record, len(jobs))
+            if not clock.fits(need):
+                return f"{where} (≈ {need:.0f} s) may not fit the {clock.left():.0f} s left"
+        if need_record:
+            if not args.whole_tasks and not clock.fits(estimate(history, "record", task,
+                                                                defaults["record"])):
+                return f"recording {where} may not fit the {clock.left():.0f} s left"
+            t0, tally = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
+            console.print(f"[bold cyan]{where}: recording {point.demos} demonstrations into {data}")
+            if data.exists():  # this study's own recording, interrupted: record it again
+                shutil.rmtree(data)
+            sim_record.record(task_obj, point.demos, args.record_seed, data, batch=64, plot=False)
+            did("record", task, t0, tally, point, dataset=str(data))
+        for job in jobs:
+            if not args.whole_tasks and not clock.fits(MIN_TRAIN_S):
+                return f"{clock.left():.0f} s left: too little to start training {where}"
+            configs = [run_config(args, task, v, s, data) for v, s in job.runs]
+            names = ", ".join(f"{v} seed {s}" for v, s in job.runs)
+            console.print(f"[bold cyan]{where}: training {names} in one program"
+                          + (f" from step {job.start}" if job.start else ""))
+            t0, tally = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
+            train_runs(configs, [run_path(point.folder, task, v, s) for v, s in job.runs], RunOptions(
+                resume=job.start > 0, overwrite=job.start == 0, deadline=clock.deadline))
+            reached = latest_step(run_path(point.folder, task, *job.runs[0]))
+            did("train", task, t0, tally, point, runs=[list(r) for r in job.runs], start=job.start,
+                reached=reached, steps=steps, full=job.start == 0 and reached >= steps)
+            if not all(run_finished(run_path(point.folder, task, v, s), steps) for v, s in job.runs):
+                return "the time limit stopped training"
+        known = history + chunk["work"]
+        if not args.whole_tasks and not clock.fits(estimate(known, "eval", task, defaults["eval"])):
+            return f"evaluating {where} may not fit the {clock.left():.0f} s left"
+        t0, tally = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
+        dirs = [run_path(point.folder, task, v, s) for v, s in pending]
+        console.print(f"[bold cyan]{where}: evaluating {len(dirs)} runs × {episodes} episodes in "
+                      "one program")
+        # every point's program records the Fₓ traces, so that points of equal physics share it
+        results = sim_eval.evaluate_runs(dirs, task=task_obj, episodes=episodes,
+                                         seed=args.eval_seed, programs=_PROGRAMS,
+                                         max_worlds=args.eval_worlds)
+        for (variant, seed), res in zip(pending, results, strict=True):
+            roll = res.outcomes
+            if not point.force_x:  # a swept point's figure is success only: keep its files small
+                roll.force_x = None
+            roll.save(rollouts_path(point.folder, task, variant, seed))
+            evaluations[(point.label, task, variant, seed)] = {
+                "point": point.label, "task": task, "variant": variant, "seed": seed,
+                "run": str(run_path(point.folder, task, variant, seed)),
+                "success": float(roll.success["success"].mean()), "n": roll.n,
+                "step": roll.extra.get("step"), "trained_steps": roll.extra.get("trained_steps")}
+        res = results[0]
+        did("eval", task, t0, tally, point, runs=len(dirs), episodes=episodes,
+            program_compile_s=round(res.seconds_compile, 1), program_run_s=round(res.seconds_run, 1),
+            control_steps_per_s=round(len(dirs) * res.control_steps / max(res.seconds_run, 1e-9)))
+        if started_clean and len(pending) == len(runs):
+            did("task", task, t_task, tally_task, point)
         return None
 
-    stopped = work_through()
-    rollouts: list[EvalOutcomes] = []
-    pending = []
-    for task in args.tasks:
-        for variant in args.variants:
-            for seed in args.seeds:
-                roll = rollouts_of(task, variant, seed)
-                if roll is None:
-                    pending.append((task, variant, seed))
-                else:
-                    rollouts.append(roll)
-    meta["complete"] = not pending
-    if rollouts:
-        demo_fx = None
-        for task in args.tasks:
-            if TASKS[task].reports_force_equilibrium and dataset_ready(dataset_path(args, task), args.demos):
-                demo_fx = demo_force_x(dataset_path(args, task))
-        files = write_report(rollouts, out, demo_fx=demo_fx,
-                             settings={k: v for k, v in dataclasses.asdict(args).items()})
-        md = files["md"].read_text()
-        header = (f"Settings: {args.demos} demonstrations per task (record seed {args.record_seed}), "
-                  f"training seeds {list(args.seeds)}, {args.episodes} evaluation episodes per "
-                  f"checkpoint (eval seed {args.eval_seed}, disjoint from the demos), training steps "
-                  f"{args.steps or 'per config'}.\n")
-        if pending:
-            header += (f"\nPartial: {len(rollouts)} of {len(rollouts) + len(pending)} runs evaluated "
-                       "so far; the next chunk adds the rest.\n")
-        files["md"].write_text(md.replace("# Evaluation results\n", f"# Evaluation results\n\n{header}", 1))
-        console.print(f"results in {out}/ (results.md, success.png"
-                      + (", foam_force.png" if "foam_png" in files else "") + ")")
+    stopped = None
+    for point in [base] + [p for _, series in sweeps for _, p in series]:
+        for task in point.tasks:
+            stopped = work_on(point, task)
+            if stopped:
+                break
+        if stopped:
+            break
+
+    missing: set[tuple[str, str, str, int]] = set()
+
+    def collect(point: Point) -> list[EvalOutcomes]:
+        got = []
+        for task in point.tasks:
+            for variant in point.variants:
+                for seed in args.seeds:
+                    roll = rollouts_of(point, task, variant, seed)
+                    if roll is None:
+                        missing.add((str(point.folder), task, variant, seed))
+                    else:
+                        got.append(roll)
+        return got
+
+    def missing_in(point: Point) -> int:
+        return sum(m[0] == str(point.folder) for m in missing)
+
+    sections = []
+    for sweep, series in sweeps:
+        done = [(value, rolls) for value, point in series if (rolls := collect(point))]
+        if done:
+            png = sweep_figure(sweep.field, done, out / f"sweep_{sweep.name}.png")
+            sections.append(f"## Sweep: {sweep.field}\n\n{sweep_markdown(sweep.field, done)}\n"
+                            f"![sweep {sweep.field}]({png.name})")
+    for _, series in sweeps:
+        for _, point in series:
+            if point.folder != out and (rolls := collect(point)):
+                _write(point, rolls, missing_in(point), args, meta, data_of, [])
+    base_rollouts = collect(base)
+    meta["complete"] = not missing
+    if base_rollouts or sections:
+        files = _write(base, base_rollouts, missing_in(base), args, meta, data_of, sections)
+        console.print(f"results in {out}/ ({', '.join(sorted(p.name for p in files.values()))})")
     save_meta()
-    if pending:
-        console.print(f"[bold]chunk done ({stopped or 'time limit'}); {len(pending)} of "
-                      f"{len(rollouts) + len(pending)} runs still to train or evaluate. Next chunk:\n"
-                      f"{next_command(argv, out)}")
+    if missing:
+        console.print(f"[bold]chunk done ({stopped or 'time limit'}); {len(missing)} runs still to "
+                      f"train or evaluate. Next chunk:\n{next_command(argv, out)}")
     else:
-        console.print(f"[bold green]study complete: {len(rollouts)} runs evaluated")
+        console.print("[bold green]study complete: every run evaluated")
     return out
+
+
+def _preamble(point: Point, args: Args, meta: dict, rollouts, missing: int) -> str:
+    prov = meta["provenance"]
+    v = prov["versions"]
+    lines = [f"Settings: {point.demos} demonstrations per task (record seed {args.record_seed}), "
+             f"training seeds {list(args.seeds)}, evaluation seed {args.eval_seed} (episodes "
+             f"disjoint from the demos), training steps {args.steps or 'per config'}"
+             + (f", task config {list(args.task_set)}" if args.task_set else "")
+             + (f", training config {list(args.config_set)}" if args.config_set else "")
+             + (f"; this point: {point.label}" if point.label else "") + ".",
+             "",
+             f"Code: commit {prov['commit']}; jax {v['jax']} (jaxlib {v['jaxlib']}), mujoco "
+             f"{v['mujoco']}, mujoco-mjx {v['mujoco-mjx']}, flax {v['flax']}, numpy {v['numpy']}; "
+             f"{prov['device']} ({prov['backend']})."]
+    seen = {json.dumps(c.get("provenance", {}).get("versions"), sort_keys=True)
+            for c in meta.get("chunks", []) if c.get("provenance")}
+    commits = {c.get("provenance", {}).get("commit") for c in meta.get("chunks", []) if c.get("provenance")}
+    if len(seen) > 1 or len(commits) > 1:
+        lines += ["", f"Note: the chunks of this study ran on {len(commits)} commit(s) and "
+                      f"{len(seen)} set(s) of versions (experiment.json, chunks[].provenance)."]
+    if args.episodes_per_mode:
+        short = []
+        for r in rollouts:
+            modes, counts = np.unique(r.modes, return_counts=True)
+            short += [f"{r.task} {r.variant} seed {r.train_seed} {m}: {c}" for m, c in
+                      zip(modes, counts, strict=True) if c < args.episodes_per_mode]
+        if short:
+            lines += ["", f"Fewer than {args.episodes_per_mode} episodes in: " + "; ".join(short)]
+    if missing:
+        lines += ["", f"Partial: {len(rollouts)} of {len(rollouts) + missing} runs evaluated "
+                      "so far; the next chunk adds the rest."]
+    return "\n".join(lines)
+
+
+def _write(point: Point, rollouts, missing: int, args: Args, meta: dict, data_of, sections):
+    demo_fx = None
+    for task in point.tasks:
+        data = data_of(point, task)
+        if TASKS[task].reports_force_equilibrium and dataset_ready(data, point.demos):
+            demo_fx = demo_force_x(data)
+    return write_report(rollouts, point.folder, demo_fx=demo_fx, print_tables=not point.label,
+                        preamble=_preamble(point, args, meta, rollouts, missing),
+                        paper=not point.label, sections=sections,
+                        settings=dataclasses.asdict(args), provenance=meta["provenance"])
 
 
 if __name__ == "__main__":

@@ -1,10 +1,18 @@
 """sim.experiment: a re-run reuses the rollouts of finished runs only while they still fit; the
-study is planned into jobs of same-shape runs and into chunks of limited time."""
+study is planned into jobs of same-shape runs and into chunks of limited time; a tiny study runs
+chunk after chunk, resumes from a packed copy without checkpoints and evaluates each task's runs
+in one compiled program."""
 
+import contextlib
+import io
+import json
+import logging
 import os
 import time
 
+import jax
 import numpy as np
+import pytest
 
 from sim.experiment import (
     Args,
@@ -95,3 +103,123 @@ def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chu
     cmd = next_command(["--tasks", "foam_stop", "--seeds", "0", "1"], tmp_path / "res")
     assert cmd == f"python -m sim.experiment --tasks foam_stop --seeds 0 1 --out {tmp_path / 'res'}"
     assert next_command(["--out", "x"], tmp_path) == "python -m sim.experiment --out x"
+
+
+# ------------------------------------------------------------------------------ the whole chain
+# One tiny study on the CPU (Foam Stop of 1 s, 4 demos, act and act_o_tau x seeds 0 and 1, a
+# 16-wide model, 6 steps, 3 evaluation episodes), run chunk after chunk as a GPU lease would.
+
+TINY = ["--tasks", "foam_stop", "--variants", "act", "act_o_tau", "--seeds", "0", "1",
+        "--demos", "4", "--episodes", "3", "--steps", "6", "--batch-size", "4",
+        "--task-set", "episode_seconds=1",
+        "--config-set", "model.chunk=8", "model.hidden_dim=16", "model.ff_dim=32", "model.n_heads=2",
+        "model.n_encoder_layers=1", "model.n_decoder_layers=1", "model.n_vae_encoder_layers=1",
+        "model.latent_dim=4", "train.val_every=3", "train.ckpt_every=3", "train.log_every=3"]
+SWEEP = ["--sweep", "demos=4,5", "--sweep-variants", "act", "act_o_tau"]
+
+
+@contextlib.contextmanager
+def eval_compiles():
+    """Counts XLA compilations of sim.eval's evaluation program while the block runs."""
+    seen = []
+
+    class Handler(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Finished XLA compilation of jit(evaluation_program)"):
+                seen.append(record.getMessage())
+
+    handler, jax_logger = Handler(), logging.getLogger("jax")
+    before = (jax.config.jax_log_compiles, jax_logger.propagate)
+    jax_logger.addHandler(handler)
+    jax.config.update("jax_log_compiles", True)
+    jax_logger.propagate = False  # counted, not printed
+    try:
+        yield seen
+    finally:
+        jax.config.update("jax_log_compiles", before[0])
+        jax_logger.propagate = before[1]
+        jax_logger.removeHandler(handler)
+
+
+def _work(folder):
+    return json.loads((folder / "experiment.json").read_text())["chunks"][-1]["work"]
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    from sim.experiment import main
+    from sim.pack import pack, unpack
+
+    root = tmp_path_factory.mktemp("study")
+    a, b = root / "a", root / "b"
+    common = TINY + ["--data-root", str(root / "data")]
+    got = {}
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):  # a chunk of 0.01 min: only the first piece of work
+        main(common + ["--out", str(a), "--chunk-minutes", "0.01"])
+    got["chunk1"], got["chunk1_out"] = _work(a), out.getvalue()
+    got["chunk1_rollouts"] = (a / "rollouts").exists()
+    with eval_compiles() as compiles:
+        main(common + ["--out", str(a), "--chunk-minutes", "0", "--whole-tasks"])
+    got["chunk2"], got["chunk2_compiles"] = _work(a), len(compiles)
+    # what a GPU call brings back: the folder without checkpoints; the next call carries it
+    unpack(pack(a, root / "packed"), b)
+    with eval_compiles() as compiles:
+        main(common + SWEEP + ["--out", str(b), "--chunk-minutes", "0", "--whole-tasks"])
+    got["chunk3"], got["chunk3_compiles"] = _work(b), len(compiles)
+    main(common + SWEEP + ["--out", str(b), "--chunk-minutes", "0"])
+    got["chunk4"] = _work(b)
+    return a, b, got
+
+
+@pytest.mark.slow
+def test_the_study_runs_chunk_after_chunk_and_resumes_without_checkpoints(chain):
+    a, b, got = chain
+    # chunk 1: the recording, then no time to train; it names the command of the next chunk
+    assert [w["kind"] for w in got["chunk1"]] == ["record"]
+    assert f"--out {a}" in " ".join(got["chunk1_out"].split()) and not got["chunk1_rollouts"]
+    # chunk 2: both jobs (act; act_o_tau) and ONE evaluation program for the task's 4 runs
+    assert [w["kind"] for w in got["chunk2"]] == ["train", "train", "eval", "task"]
+    assert got["chunk2_compiles"] == 1
+    assert sorted(p.name for p in (a / "rollouts").iterdir()) == [
+        f"foam_stop-{v}-seed{s}.npz" for v in ("act", "act_o_tau") for s in (0, 1)]
+    # chunk 3 on the packed copy (no checkpoints): the base runs are not trained again; the
+    # swept value demos=4 is the base study, demos=5 its own point, evaluated with the compiled
+    # program of chunk 2 (same shapes, physics and episodes)
+    assert not list((b / "runs").rglob("checkpoints"))  # the base runs were not trained again
+    assert [(w["kind"], w["point"]) for w in got["chunk3"]] == [
+        ("record", "demos=5"), ("train", "demos=5"), ("train", "demos=5"), ("eval", "demos=5"),
+        ("task", "demos=5")]
+    assert got["chunk3_compiles"] == 0
+    assert got["chunk4"] == []  # complete: nothing left to do
+    meta = json.loads((b / "experiment.json").read_text())
+    assert meta["complete"] and meta["provenance"]["versions"]["mujoco-mjx"] != "not installed"
+    assert len(meta["evaluations"]) == 8
+
+
+@pytest.mark.slow
+def test_the_study_report_has_spread_paper_sweep_and_provenance(chain):
+    _, b, _ = chain
+    md = (b / "results.md").read_text()
+    for part in ("## Per-seed spread", "## Beside the paper", "## Sweep: demos", "demos=5",
+                 "Code: commit", "mujoco-mjx", "![sweep demos](sweep_demos.png)"):
+        assert part in md, part
+    assert (b / "sweep_demos.png").stat().st_size > 0 and (b / "foam_force.png").exists()
+    assert "| act |" in (b / "sweeps" / "demos-5" / "results.md").read_text()
+    for run in (b / "runs").iterdir():
+        assert {"metrics.jsonl", "best.json", "config.json"} <= {p.name for p in run.iterdir()}
+
+
+@pytest.mark.slow
+def test_a_run_evaluated_with_its_task_matches_it_evaluated_alone(chain):
+    from sim.eval import evaluate_runs
+    from sim.tasks import make
+
+    a, _, _ = chain
+    run = a / "runs" / "foam_stop_act_o_tau-seed1"
+    [alone] = evaluate_runs([run], task=make("foam_stop", episode_seconds=1), episodes=3,
+                            show_progress=False)
+    grouped = EvalOutcomes.load(a / "rollouts" / "foam_stop-act_o_tau-seed1.npz")
+    np.testing.assert_array_equal(alone.outcomes.modes, grouped.modes)
+    np.testing.assert_array_equal(alone.outcomes.success["success"], grouped.success["success"])
+    np.testing.assert_allclose(alone.outcomes.force_x, grouped.force_x, rtol=2e-3, atol=2e-2)

@@ -1,0 +1,89 @@
+"""sim.sweep: the study's --task-set / --config-set / --sweep settings by dotted name, and the
+study points sim.experiment makes of them (no MJX compiled: fast)."""
+
+import pytest
+
+from actjax.config import get_config
+from sim import servo as servo_lib
+from sim.experiment import Args, dataset_path, study_points
+from sim.sweep import SettingError, Sweep, run_config, task_config
+from sim.tasks import TASKS
+
+
+def test_task_settings_by_dotted_name_preset_and_multiplier():
+    base = TASKS["foam_stop"].default_config()
+    cfg = task_config("foam_stop", [("servo", "xm_motor"), ("servo.position_p_gain", "400")])
+    assert isinstance(cfg.servo, servo_lib.MotorServoConfig)
+    assert cfg.servo.position_p_gain == (400.0,) * 7  # one value for every joint
+    # a bare servo field means servo.<field> (as sim.cue writes it); xK multiplies the value it replaces
+    cfg = task_config("foam_stop", [("current_noise", "x3")])
+    assert cfg.servo.current_noise == 3 * base.servo.current_noise
+    assert task_config("foam_stop", [("servo.current_noise", "x0")]).servo.current_noise == 0.0
+    assert task_config("foam_stop", [("servo.latency_ticks", "0")]).servo.latency_ticks == 0
+    assert task_config("foam_stop", [("stiffness", "1500")]).stiffness == 1500.0
+    assert task_config("foam_stop", []) == base
+
+
+def test_settings_that_cannot_apply_are_refused_with_the_fix():
+    with pytest.raises(SettingError, match=r"no field 'position_p_gain'.*--task-set servo=xm_motor"):
+        task_config("foam_stop", [("servo.position_p_gain", "400")])  # the sysid_p law has kp
+    with pytest.raises(SettingError, match="latency_ticks must be 0 or 1"):  # the config's own check
+        task_config("foam_stop", [("servo.latency_ticks", "2")])
+    with pytest.raises(SettingError, match="not a number"):
+        task_config("foam_stop", [("stiffness", "soft")])
+    with pytest.raises(SettingError, match="whole numbers"):
+        task_config("foam_stop", [("servo.latency_ticks", "0.5")])
+    with pytest.raises(SettingError, match="unknown servo preset"):
+        task_config("foam_stop", [("servo", "xm_motr")])
+    with pytest.raises(SettingError, match="has no field 'stiffness'"):  # bottle_press has k_soft/k_stiff
+        task_config("bottle_press", [("stiffness", "1500")])
+    with pytest.raises(SettingError, match="at least two values"):
+        Sweep.parse("demos=50")
+    with pytest.raises(SettingError, match="FIELD=VALUE"):
+        Sweep.parse("demos")
+
+
+def test_training_settings_by_dotted_name():
+    cfg = run_config(get_config("foam_stop_act"), [("model.hidden_dim", "16"), ("model.n_heads", "2"),
+                                                   ("train.lr", "1e-3")])
+    assert (cfg.model.hidden_dim, cfg.model.n_heads, cfg.train.lr) == (16, 2, 1e-3)
+    with pytest.raises(SettingError, match="n_heads"):  # ModelConfig's own check: 16 % 3
+        run_config(get_config("foam_stop_act"), [("model.hidden_dim", "16"), ("model.n_heads", "3")])
+
+
+def test_each_swept_value_is_its_own_point_and_the_base_value_is_the_base_study(tmp_path):
+    args = Args(tasks=("foam_stop", "bottle_press"), seeds=(0, 1), demos=50,
+                sweep=("servo.current_noise=x0,x1,x3", "demos=20,50"), sweep_tasks=("foam_stop",))
+    base, sweeps = study_points(args, tmp_path)
+    assert base.folder == tmp_path and base.tasks == ["foam_stop", "bottle_press"]
+    (noise, noise_points), (demos, demo_points) = sweeps
+    assert noise.field == "servo.current_noise" and [v for v, _ in noise_points] == ["x0", "x1", "x3"]
+    x0, x1, x3 = (p for _, p in noise_points)
+    assert x1.folder == tmp_path  # x1 is the base study's physics: its runs are the base's
+    assert x0.folder == tmp_path / "sweeps" / "servo.current_noise-x0"
+    assert x0.configs["foam_stop"].servo.current_noise == 0.0 and x0.variants == ["act", "act_o", "act_o_tau"]
+    assert x3.configs["foam_stop"].servo.current_noise == 3 * base.configs["foam_stop"].servo.current_noise
+    assert not x0.force_x and base.force_x  # the Fₓ figure is the base study's
+    d20, d50 = (p for _, p in demo_points)
+    assert (d20.demos, d20.folder, d50.folder) == (20, tmp_path / "sweeps" / "demos-20", tmp_path)
+    # datasets: default physics keep the plain name, every other task config its own folder
+    plain = dataset_path(args, "foam_stop", 50, base.configs["foam_stop"])
+    assert plain.name == "foam_stop-50eps-seed0"
+    assert dataset_path(args, "foam_stop", 50, x0.configs["foam_stop"]) not in (
+        plain, dataset_path(args, "foam_stop", 50, x3.configs["foam_stop"]))
+    assert dataset_path(args, "foam_stop", 20, base.configs["foam_stop"]).name == "foam_stop-20eps-seed0"
+
+
+def test_a_sweep_value_a_sweep_task_cannot_take_is_refused_before_any_work(tmp_path):
+    args = Args(tasks=("foam_stop",), sweep=("servo.position_p_gain=400,800",))
+    with pytest.raises(SettingError, match="servo=xm_motor"):
+        study_points(args, tmp_path)
+    args = Args(tasks=("foam_stop",), task_set=("servo=xm_motor",),
+                sweep=("servo.position_p_gain=400,800,1600",))
+    base, [(_, series)] = study_points(args, tmp_path)
+    assert [p.folder.name for _, p in series] == ["servo.position_p_gain-400", tmp_path.name,
+                                                  "servo.position_p_gain-1600"]
+    with pytest.raises(SettingError, match="whole numbers of demonstrations"):
+        study_points(Args(tasks=("foam_stop",), sweep=("demos=20,many",)), tmp_path)
+    with pytest.raises(SettingError, match="--config-set"):
+        study_points(Args(tasks=("foam_stop",), config_set=("model.hidden=3",)), tmp_path)
