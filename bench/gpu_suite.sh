@@ -26,6 +26,16 @@
 #                   samples/s and MFU in $OUT/train_variants.jsonl
 #   runs:R[,R..]    R runs of foam_stop_act_o_tau (batch 32, fp32) in one vmapped program beside
 #                   R processes sharing the card (bench/train_throughput.py --runs) [not yet timed]
+#   study ARGS...   one chunk of the simulated study, `python -m sim.experiment ARGS` (every argument
+#                   after `study` is its own; it must be the last part and ARGS must hold --out DIR,
+#                   --whole-tasks and --chunk-minutes M, M ≤ 8.5 in a 10-minute call), then the
+#                   results folder without checkpoints packed into $OUT (sim.pack: DIR.zip or parts
+#                   of 15 MiB). Carry DIR (unpacked here from the last call) so the next call skips
+#                   what is done; set ACTJAX_COMMIT=<commit> (the device copy has no .git). The
+#                   compilation cache comes back as jax_cache.zip when ≤ 15 MiB (carry it as
+#                   .jax_cache: the next call's compiles become loads).
+#     bash bench/gpu_suite.sh study --out results/study --seeds 0 1 2 --episodes-per-mode 200 \
+#       --whole-tasks --chunk-minutes 8.5
 # Needs two git-ignored wheel folders in the repo root, carried to the device machine:
 #   .wheels      mujoco, mujoco-mjx, tyro (../shared/device/fetch-wheels.sh makes it)
 #   .wheels_ref  lerobot 0.6.1 and the packages its ACT import needs besides the image's torch,
@@ -42,13 +52,27 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
-[ $# -gt 0 ] || { sed -n 2,38p "$0"; exit 2; }
-for part in "$@"; do  # refuse a misspelt part before spending device time on the install
+[ $# -gt 0 ] || { sed -n 2,46p "$0"; exit 2; }
+parts=() study_args=() study_out=""
+while [ $# -gt 0 ]; do  # `study` takes every argument after it
+  if [ "$1" = study ]; then shift; study_args=("$@"); parts+=(study); break; fi
+  parts+=("$1"); shift
+done
+for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | mjx:* | profile:* | variants:* | variants32:* | perf21 | runs:*) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, runs:R)"; exit 2 ;;
+  latency | train:* | lerobot | lerobot:* | eval | mjx:* | profile:* | variants:* | variants32:* | perf21 | runs:* | study) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, runs:R, study ARGS)"; exit 2 ;;
   esac
 done
+if [[ " ${parts[*]} " == *" study "* ]]; then
+  prev=""
+  for a in "${study_args[@]}"; do
+    [ "$prev" = --out ] && study_out=$a
+    case $a in --out=*) study_out=${a#--out=} ;; esac
+    prev=$a
+  done
+  [ -n "$study_out" ] || { echo "study needs --out DIR: the results folder that comes back and that the next call carries"; exit 2; }
+fi
 
 python3 -m pip install -q --no-index --no-deps --find-links .wheels .wheels/*.whl || exit 1
 # every command below also runs from the checkout, so an old setuptools there (the project needs
@@ -78,7 +102,7 @@ lerobot_batches() {  # lerobot_batches ":B,B" (or ""): LeRobot's train step, fp3
   done
 }
 
-for part in "$@"; do
+for part in "${parts[@]}"; do
   case $part in
   latency)
     for dt in float32 bfloat16; do
@@ -115,6 +139,19 @@ for part in "$@"; do
       baseline maxpool_vjp+s2d_conv1 maxpool_vjp+s2d_conv1+sdpa+bf16_params --out "$OUT/train_variants.jsonl"
     step 210 train_variants.log python3 bench/train_variants.py --batch 16 --dtype float32 --variants \
       baseline maxpool_vjp+s2d_conv1 --out "$OUT/train_variants.jsonl" ;;
+  study)
+    # Compiles are most of a chunk (each MJX program 20-40 s on an H100): the persistent cache goes
+    # to .jax_cache, which comes back as jax_cache.zip when it fits one file; carry it (unpacked
+    # into .jax_cache) to the next call and its programs load instead of compiling (same card
+    # kind and code only; XLA keys each entry by both).
+    export ACTJAX_COMPILATION_CACHE=$PWD/.jax_cache
+    mkdir -p .jax_cache
+    # the experiment keeps to its --chunk-minutes; the limit only stops a hang, leaving time to pack
+    step "${STUDY_LIMIT_S:-560}" study.log python3 -m sim.experiment "${study_args[@]}"
+    # $OUT returns 8 files, 64 MiB in all: gpu.txt, study.log, ≤ 3 parts of results, the cache
+    python3 -m sim.pack "$study_out" --out "$OUT" --max-parts 3 2>&1 | tee -a "$OUT/study.log"
+    echo "compilation cache: $(du -sm .jax_cache | cut -f1) MiB in $(find .jax_cache -type f | wc -l) files" | tee -a "$OUT/study.log"
+    python3 -m sim.pack .jax_cache --out "$OUT" --max-mib 15 --max-parts 1 2>&1 | tee -a "$OUT/study.log" ;;
   profile:*)
     for dt in $(echo "${part#profile:}" | tr , ' '); do
       step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --out /tmp/profile
