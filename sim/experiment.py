@@ -304,6 +304,18 @@ def estimate(history: list[dict], kind: str, task: str, default: float, **match)
     return max(own or [e["seconds"] for e in seen] or [default])
 
 
+def task_estimate(known: list[dict], task: str, record: bool, jobs: int, defaults: dict) -> float:
+    """A whole task's time (--whole-tasks): the longest whole task before (of this task, else of
+    any), plus a recording where that one had none; else the sum of its pieces' estimates."""
+    rec = estimate(known, "record", task, defaults["record"]) if record else 0.0
+    whole = [e for e in known if e.get("kind") == "task"]
+    whole = [e for e in whole if e.get("task") == task] or whole
+    if whole:
+        return max(e["seconds"] + (0.0 if e.get("recorded") else rec) for e in whole)
+    return (rec + jobs * estimate(known, "train", task, defaults["train"], full=True)
+            + estimate(known, "eval", task, defaults["eval"]))
+
+
 def next_command(argv: list[str], out: Path) -> str:
     """The command that continues this study: the same arguments, with the results folder fixed."""
     args = list(argv)
@@ -495,15 +507,6 @@ def main(argv: list[str] | None = None) -> Path:
                               args.eval_seed, episodes_for(args, task_of(point, task)),
                               steps_of(point, task))
 
-    def task_estimate(point: Point, task: str, record: bool, jobs: int) -> float:
-        known = history + chunk["work"]
-        whole = [e["seconds"] for e in known if e.get("kind") == "task" and e.get("task") == task]
-        if whole:
-            return max(whole)
-        return ((estimate(known, "record", task, defaults["record"]) if record else 0.0)
-                + jobs * estimate(known, "train", task, defaults["train"], full=True)
-                + estimate(known, "eval", task, defaults["eval"]))
-
     def work_on(point: Point, task: str) -> str | None:
         """This chunk's share of one task of one point; returns why it stopped, or None when the
         task is done."""
@@ -517,9 +520,10 @@ def main(argv: list[str] | None = None) -> Path:
         need_record = not dataset_ready(data, point.demos, point.configs[task])
         jobs = plan_training(args, point.folder, task, steps, runs=pending, variants=point.variants)
         t_task, tally_task = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
-        started_clean = need_record or jobs  # this chunk does the task's work from its start
+        # this chunk trains and evaluates the whole task: its time is a whole task's
+        started_clean = bool(jobs) and all(j.start == 0 for j in jobs)
         if args.whole_tasks:
-            need = task_estimate(point, task, need_record, len(jobs))
+            need = task_estimate(history + chunk["work"], task, need_record, len(jobs), defaults)
             if not clock.fits(need):
                 return f"{where} (≈ {need:.0f} s) may not fit the {clock.left():.0f} s left"
         if need_record:
@@ -573,7 +577,7 @@ def main(argv: list[str] | None = None) -> Path:
             program_compile_s=round(res.seconds_compile, 1), program_run_s=round(res.seconds_run, 1),
             control_steps_per_s=round(len(dirs) * res.control_steps / max(res.seconds_run, 1e-9)))
         if started_clean and len(pending) == len(runs):
-            did("task", task, t_task, tally_task, point)
+            did("task", task, t_task, tally_task, point, recorded=need_record)
         return None
 
     stopped = None

@@ -22,6 +22,7 @@ from sim.experiment import (
     plan_training,
     run_path,
     saved_rollouts,
+    task_estimate,
 )
 from sim.report import EvalOutcomes
 
@@ -64,6 +65,17 @@ def test_evaluates_again_after_further_training_or_a_damaged_file(tmp_path):
     assert saved_rollouts(path2, run2, "foam_stop", "act_tau", 1, 0, 4) is None
 
 
+def test_rollouts_that_name_their_training_stand_without_checkpoints(tmp_path):
+    path = tmp_path / "rollouts" / "foam_stop-act-seed0.npz"
+    EvalOutcomes("foam_stop", "act", np.array(["h4cm"] * 4), {"success": np.ones(4, bool)},
+                 train_seed=0, eval_seed=0, extra={"trained_steps": 3000}).save(path)
+    gone = tmp_path / "runs" / "foam_stop_act-seed0"  # packed away: no checkpoints came back
+    assert saved_rollouts(path, gone, "foam_stop", "act", 0, 0, 4, steps=3000) is not None
+    assert saved_rollouts(path, gone, "foam_stop", "act", 0, 0, 4, steps=6000) is None  # train more
+    _, old = _finished_run(tmp_path / "old")  # rollouts that do not say: only with the checkpoint
+    assert saved_rollouts(old, gone, "foam_stop", "act_tau", 1, 0, 4) is None
+
+
 def _checkpoint(run, step):
     (run / "checkpoints" / str(step)).mkdir(parents=True)
 
@@ -100,6 +112,15 @@ def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chu
     assert estimate(history, "eval", "foam_stop", 180.0) == 55.0
     assert estimate(history, "eval", "foam_stop", 180.0, compiles=False) == 4.0
     assert estimate(history, "record", "foam_stop", 180.0) == 180.0
+    # --whole-tasks: a whole task before (of this task, else of another), plus the recording
+    # that one did not need; without one, the sum of the pieces
+    defaults = {"record": 60.0, "train": 60.0, "eval": 90.0}
+    assert task_estimate([], "foam_stop", True, 2, defaults) == 60 + 2 * 60 + 90
+    history += [{"kind": "record", "task": "foam_stop", "seconds": 30.0},
+                {"kind": "task", "task": "foam_stop", "seconds": 150.0, "recorded": False}]
+    assert task_estimate(history, "foam_stop", False, 2, defaults) == 150.0
+    assert task_estimate(history, "foam_stop", True, 2, defaults) == 180.0
+    assert task_estimate(history, "plug_insert", True, 2, defaults) == 180.0  # foam's, + its record
     cmd = next_command(["--tasks", "foam_stop", "--seeds", "0", "1"], tmp_path / "res")
     assert cmd == f"python -m sim.experiment --tasks foam_stop --seeds 0 1 --out {tmp_path / 'res'}"
     assert next_command(["--out", "x"], tmp_path) == "python -m sim.experiment --out x"
