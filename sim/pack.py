@@ -4,8 +4,9 @@ size (the GPU device machine: at most 8 files of 16 MiB), and unpacked again.
     python -m sim.pack results/study --out $OUT            # study.zip, or study.zip.part01 ...
     python -m sim.pack --unpack FILES_AT/study.zip* --to results/study
 
-Packed: everything of the folder except training checkpoints (`checkpoints/`: 4-5 MB a run of the
-state-only model, params and optimizer state, so a 48-run study is ≈ 200 MB) and compile caches:
+Packed: everything of the folder except training checkpoints (`checkpoints/`: ≈ 4 MB a saved step
+of the state-only model, 1.4 MB of params and twice that of Adam state, 2-3 steps kept per run, so
+≈ 0.5 GB for a 48-run study):
 results.md, success.*, figures, rollouts/*.npz, experiment.json, every run's config.json,
 metrics.jsonl, best.json and loss.png. sim.experiment continues from such a folder without the
 checkpoints (rollouts record what they evaluated). One zip, cut into parts of `--max-mib` when
