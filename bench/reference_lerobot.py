@@ -14,7 +14,7 @@ Make the reference interpreter (Python >= 3.12, kept out of the project's depend
 
 Modes (the architecture is the paper config, ACT-o+tau: 14-d state = qpos (+) effort, 7-d action,
 chunk 100, d 512, ff 3200, 8 heads, 4 encoder layers, 1 decoder layer, 4 VAE layers, latent 32,
-ResNet18 with frozen BN, random weights):
+ResNet18 with frozen BN, random weights; the size flags, e.g. --dim-model, set another):
 
     latency  batch-1 `ACTPolicy.predict_action_chunk` (eval, no grad) for --cameras/--height/--width
              at --threads; prints build time, first call, and every timed call in seconds.
@@ -152,7 +152,7 @@ def allow_import_without_opencv() -> None:
 
 
 def build_policy(args, device: str):
-    """LeRobot ACTPolicy with the paper architecture and random weights (no hub, no download)."""
+    """LeRobot ACTPolicy with the architecture of the flags (paper config by default), random weights."""
     import torch
 
     allow_import_without_opencv()
@@ -173,13 +173,13 @@ def build_policy(args, device: str):
         chunk_size=args.chunk,
         n_action_steps=args.chunk,
         pretrained_backbone_weights=None,  # random weights: nothing is downloaded
-        dim_model=512,
-        n_heads=8,
-        dim_feedforward=3200,
-        n_encoder_layers=4,
-        n_decoder_layers=1,  # the original's effective decoder depth (decoder output "first")
-        n_vae_encoder_layers=4,
-        latent_dim=32,
+        dim_model=args.dim_model,
+        n_heads=args.heads,
+        dim_feedforward=args.dim_feedforward,
+        n_encoder_layers=args.encoder_layers,
+        n_decoder_layers=args.decoder_layers,
+        n_vae_encoder_layers=args.vae_layers,
+        latent_dim=args.latent_dim,
         use_vae=True,
         pre_norm=False,
         dropout=0.1,
@@ -359,6 +359,17 @@ def parse_args(argv=None):
     p.add_argument("--action-dim", type=int, default=7)
     p.add_argument("--env-state-dim", type=int, default=7, help="only used with --cameras 0")
     p.add_argument("--seed", type=int, default=0)
+    # the architecture; defaults are the paper config (decoder depth 1: the original's effective
+    # depth, decoder output "first"). The small state-only configs (e.g. foam_stop_act_o_tau) are
+    # --dim-model 64 --heads 4 --dim-feedforward 256 --encoder-layers 2 --decoder-layers 2
+    # --vae-layers 2 --latent-dim 16 --chunk 50 --cameras 0 --env-state-dim 3
+    p.add_argument("--dim-model", type=int, default=512)
+    p.add_argument("--heads", type=int, default=8)
+    p.add_argument("--dim-feedforward", type=int, default=3200)
+    p.add_argument("--encoder-layers", type=int, default=4)
+    p.add_argument("--decoder-layers", type=int, default=1)
+    p.add_argument("--vae-layers", type=int, default=4)
+    p.add_argument("--latent-dim", type=int, default=32)
     p.add_argument("--json-out", default=None, help="also write the result JSON to this file")
     args = p.parse_args(argv)
     if args.cameras < 0 or args.height < 32 or args.width < 32:
