@@ -25,7 +25,10 @@ STIFF, SOFT = 0, 1
 
 @dataclasses.dataclass(frozen=True)
 class BottlePressConfig(base.TaskConfig):
-    episode_seconds: float = 5.0
+    # s: with the motor-model servos and the varied operators (sim.tasks.teleop.HUMAN_VARIATION)
+    # the follower needs ~1.5 s from the end of the approach to the cap (coming to rest at the
+    # hover, then ~20 mm of leader travel before it moves) and lifts off ~40 mm behind the leader
+    episode_seconds: float = 6.0
     top: float = 0.10  # undeformed cap top [m] (visible)
     center: tuple[float, float] = (0.36, 0.0)
     half_range: tuple[float, float] = (0.04, 0.06)
@@ -55,27 +58,31 @@ def cap_force(cfg: BottlePressConfig, compression, soft):
 # ----------------------------------------------------------------------- scripted teleoperator
 @dataclasses.dataclass(frozen=True)
 class BottlePressTeleopConfig(teleop.TeleopConfig):
-    pause_s: tuple[float, float] = (0.2, 0.4)
-    stall_ratio: float = 0.45  # locked bottle slows the follower to ~1/5, vented to ~3/4
+    pause_s: tuple[float, float] = (0.2, 0.4)  # hover, the follower at rest, before pressing
+    # m above the cap: the follower's room to descend before contact, as Foam Stop (see there)
+    approach_clearance: float = 0.045
     collapse_margin: float = 0.005  # m: press until the cap is seen this far past collapse_depth
-    retreat_speed: tuple[float, float] = (0.06, 0.1)  # m/s
-    retreat_to: float = 0.06  # m above the point where the resistance was noticed
+    # m: pull back until the follower is seen this far above where the resistance was noticed
+    # (twice the task's retreat_height: clearly off the bottle, whatever the servos' sag)
+    retreat_to: float = 0.06
 
 
 class BottlePressTeleop(teleop.ScriptedTeleop):
-    """Hover above the bottle, press down at a steady speed; if the follower visibly stalls on the
-    bottle (it resists), pull back up after a reaction time; if the bottle gives way, keep pressing
-    until it is seen collapsed, then hold."""
+    """Hover above the bottle until the follower has come to rest there, press down at a steady
+    speed; if the follower visibly stalls on the bottle (it resists: it slows to a fraction of its
+    own descent speed, `watch_own_descent`), pull back after a reaction time until the follower is
+    seen well clear of it; if the bottle gives way, keep pressing until it is seen collapsed, then
+    hold. The vented bottle barely slows the follower before it buckles (k_soft = 600 N/m against
+    the servos' 500-1300 N/m vertical stiffness), the locked one (6000 N/m) stops it."""
 
     config_class = BottlePressTeleopConfig
     APPROACH, PRESS, HOLD, RETREAT = 0, 1, 2, 3
 
     def draw_params(self, rng):
         c = self.config
-        r = jax.random.split(rng, 3)
+        r = jax.random.split(rng, 2)
         p = super().draw_params(r[0])
         p["pause_ticks"] = jnp.round(teleop.draw(r[1], c.pause_s) / self.dt).astype(jnp.int32)
-        p["retreat_speed"] = teleop.draw(r[2], c.retreat_speed)
         return p
 
     def plan(self, obs, ts):
@@ -84,26 +91,29 @@ class BottlePressTeleop(teleop.ScriptedTeleop):
                            jnp.float32(tc.top + c.approach_clearance)])
         up = jnp.array([0.0, 0.0, 1.0], jnp.float32)
         ph = ts.phase
-        pressing = ts.tick - ts.phase_tick >= p["pause_ticks"]
+        seen = ts.follower_hist[-3:].mean(0)  # a glance, not one encoder sample
+
+        # the press begins once the hover has lasted the pause and the follower is seen at rest
+        begin = ((ph == self.PRESS) & (ts.watch_tick < 0)
+                 & (ts.tick - ts.phase_tick >= p["pause_ticks"]) & self.follower_at_rest(ts))
+        ts = self.start_watch(ts, begin)
+        pressing = (ph == self.PRESS) & (ts.watch_tick >= 0)
+
         tcp_approach = teleop.move_toward(ts.tcp, above, p["move_speed"] * dt)
         tcp_press = ts.tcp - up * jnp.where(pressing, p["descend_speed"] * dt, 0.0)
-        tcp_retreat = teleop.move_toward(ts.tcp, ts.anchor + up * c.retreat_to,
-                                         p["retreat_speed"] * dt)
+        # pulling back off the bottle is a free-space move: at the transfer speed
+        tcp_retreat = self.lift_until_seen(ts, ts.anchor[2] + c.retreat_to, p["move_speed"])
         tcp = jnp.select([ph == self.APPROACH, ph == self.PRESS, ph == self.HOLD],
                          [tcp_approach, tcp_press, ts.tcp], tcp_retreat)
 
-        watched, react = self.watch_descent(ts, p["descend_speed"])
-        in_press = (ph == self.PRESS) & (ts.tick - ts.phase_tick >= p["pause_ticks"] + teleop.WINDOW)
-        ts = jax.tree.map(lambda a, b: jnp.where(in_press, a, b), watched, ts)
+        watched, react = self.watch_own_descent(ts)
+        ts = jax.tree.map(lambda a, b: jnp.where(pressing, a, b), watched, ts)
         ts = ts.replace(tcp=tcp)
         reached = (ph == self.APPROACH) & (jnp.linalg.norm(tcp_approach - above) < 1e-4)
         ts = self.enter(ts, reached, self.PRESS)
-        seen = ts.follower_hist[-3:].mean(0)
         collapsed = (ph == self.PRESS) & (seen[2] <= tc.top - tc.collapse_depth - c.collapse_margin)
         ts = self.enter(ts, collapsed, self.HOLD)
-        resist = in_press & react & ~collapsed
-        ts = ts.replace(anchor=jnp.where(resist, seen, ts.anchor))
-        return self.enter(ts, resist, self.RETREAT)
+        return self.enter(ts, pressing & react & ~collapsed, self.RETREAT)
 
 
 # ---------------------------------------------------------------------------------------- the task

@@ -22,7 +22,12 @@ from sim.tasks import base, teleop
 
 @dataclasses.dataclass(frozen=True)
 class FoamStopConfig(base.TaskConfig):
-    episode_seconds: float = 6.0
+    # s: the slowest varied operator (sim.tasks.teleop.HUMAN_VARIATION's speed factor 0.75: 15
+    # mm/s descent) on the 4 cm block needs ~7.5 s with the sysid_p servos, whose follower hangs
+    # only ~10 mm below the hovering leader (32 mm with xm_motor), so the leader travels ~80 mm:
+    # approach <= 1.5 s, the follower coming to rest at the hover ~0.6 s, the descent ~5.3 s,
+    # reaction, 0.5 s at rest (measured: the last settle began at 6.8 s of 48 varied episodes)
+    episode_seconds: float = 8.0
     heights: tuple[float, ...] = (0.04, 0.06, 0.08)  # undeformed top [m], hidden mode
     center: tuple[float, float] = (0.36, 0.0)
     half_range: tuple[float, float] = (0.04, 0.06)  # uniform planar offset [m]
@@ -38,18 +43,27 @@ class FoamStopConfig(base.TaskConfig):
 # ----------------------------------------------------------------------- scripted teleoperator
 @dataclasses.dataclass(frozen=True)
 class FoamStopTeleopConfig(teleop.TeleopConfig):
-    pause_s: tuple[float, float] = (0.2, 0.4)  # hover above the block before descending
-    stall_ratio: float = 0.55  # the foam slows the follower to ~1/3 of the leader's speed
-    press_depth: tuple[float, float] = (0.0, 0.001)  # m: keep the follower this far below where
-    # it was when the operator reacted to the stall ("light contact"), by watching it
+    pause_s: tuple[float, float] = (0.2, 0.4)  # hover, the follower at rest, before descending
+    # m: the leader hovers this far above the highest top, the follower hanging lower by the
+    # servos' sag (at the hover, measured: up to 32 mm with xm_motor, 10 with sysid_p): 45 mm
+    # leaves the follower >= 12 mm for `watch_own_descent`, arm_drop (3 mm) and one judging
+    # window at the fastest descent (0.2 s at 44 mm/s)
+    approach_clearance: float = 0.045
+    # m: keep the follower this far below where it was seen when the stall was noticed ("light
+    # contact": pressed visibly into the foam, 3-6 N of its 3000 N/m beyond the stall point), by
+    # watching it. Above one encoder step at the tool (~0.5 mm, 1.5 N of foam), which the visual
+    # servo cannot resolve: at 0-1 mm the stiffer sysid_p follower settled near the band's floor
+    press_depth: tuple[float, float] = (0.001, 0.002)
     settle_gain: float = 0.15  # per tick, of the follower's height error fed to the leader
     settle_speed: float = 0.02  # m/s, fastest leader correction while settling
 
 
 class FoamStopTeleop(teleop.ScriptedTeleop):
-    """Hover above the block, descend at a steady speed, and when the follower visibly stalls on the
-    foam (after a reaction time), hold the follower where it was then: the operator moves the
-    leader by what they see of the follower's height (slow visual servo), never by force."""
+    """Hover above the block until the follower has come to rest there, descend at a steady speed,
+    and when the follower visibly stalls on the foam (it slows to a fraction of its own descent
+    speed: `watch_own_descent`), after a reaction time hold the follower `press_depth` below where
+    it was seen to stall: the operator moves the leader by what they see of the follower's height
+    (slow visual servo), never by force."""
 
     config_class = FoamStopTeleopConfig
     APPROACH, DESCEND, SETTLE = 0, 1, 2
@@ -67,28 +81,31 @@ class FoamStopTeleop(teleop.ScriptedTeleop):
         z_above = max(self.task.config.heights) + c.approach_clearance
         above = jnp.stack([obs["env_state"][0], obs["env_state"][1], jnp.float32(z_above)])
         down = jnp.array([0.0, 0.0, 1.0], jnp.float32)
+        ph = ts.phase
+
+        # the descent begins once the hover has lasted the pause and the follower is seen at rest
+        # (the soft servos let it sink on after the leader stopped: a slowdown judged while it
+        # still sinks would be none)
+        begin = ((ph == self.DESCEND) & (ts.watch_tick < 0)
+                 & (ts.tick - ts.phase_tick >= p["pause_ticks"]) & self.follower_at_rest(ts))
+        ts = self.start_watch(ts, begin)
+        descending = (ph == self.DESCEND) & (ts.watch_tick >= 0)
 
         tcp_approach = teleop.move_toward(ts.tcp, above, p["move_speed"] * dt)
-        descending = ts.tick - ts.phase_tick >= p["pause_ticks"]
         tcp_descend = ts.tcp - down * jnp.where(descending, p["descend_speed"] * dt, 0.0)
         seen_z = ts.follower_hist[-3:, 2].mean()  # a glance, not one encoder sample
         dz = jnp.clip(c.settle_gain * (ts.anchor[2] - p["press_depth"] - seen_z),
                       -c.settle_speed * dt, c.settle_speed * dt)
         tcp_settle = ts.tcp + down * dz
-        ph = ts.phase
         tcp = jnp.where(ph == self.APPROACH, tcp_approach,
                         jnp.where(ph == self.DESCEND, tcp_descend, tcp_settle))
 
-        watched, react = self.watch_descent(ts, p["descend_speed"])
-        # judge the follower's speed only once the window holds descent alone
-        in_descent = (ph == self.DESCEND) & (ts.tick - ts.phase_tick >= p["pause_ticks"] + teleop.WINDOW)
-        ts = jax.tree.map(lambda a, b: jnp.where(in_descent, a, b), watched, ts)
+        watched, react = self.watch_own_descent(ts)
+        ts = jax.tree.map(lambda a, b: jnp.where(descending, a, b), watched, ts)
         ts = ts.replace(tcp=tcp)
         reached = (ph == self.APPROACH) & (jnp.linalg.norm(tcp_approach - above) < 1e-4)
         ts = self.enter(ts, reached, self.DESCEND)
-        stop = in_descent & react
-        ts = ts.replace(anchor=jnp.where(stop, ts.follower_hist[-3:].mean(0), ts.anchor))
-        return self.enter(ts, stop, self.SETTLE)
+        return self.enter(ts, descending & react, self.SETTLE)
 
 
 # ---------------------------------------------------------------------------------------- the task

@@ -11,6 +11,8 @@ any lag under contact, and the effort cue, come from the physics.
 Task scripts live next to their task (e.g. `sim/tasks/foam_stop.py`), subclass `ScriptedTeleop`,
 implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...) and are named by
 their task's `teleop_class`. Helpers: `follower_tcp`, `follower_velocity`, `watch_descent`,
+`follower_at_rest`, `lift_until_seen`, `start_watch` + `watch_own_descent` (a stall judged by the follower's own
+descent, not by a ratio to the leader's speed: it holds whatever the servo law's lag and sag),
 `enter`, `move_toward`.
 
 Operator variation (all off by default; `HUMAN_VARIATION` sets the documented values, e.g.
@@ -46,6 +48,10 @@ class TeleopState:
     armed: jax.Array  # () bool: the follower has been seen moving with the leader
     notice_tick: jax.Array  # () int32, tick at which a stall was first seen, -1 if none
     anchor: jax.Array  # (3,) a remembered position (e.g. where contact was noticed)
+    # watch_own_descent: tick and seen follower position where the watched descent began, then
+    # where it armed (the follower `arm_drop` lower); watch_tick -1 while no descent is watched
+    watch_tick: jax.Array  # () int32
+    watch_pos: jax.Array  # (3,)
     params: dict[str, jax.Array]  # per-episode draws (speeds, delays, depths)
 
 
@@ -59,6 +65,21 @@ class TeleopConfig:
     stall_ratio: float = 0.35  # follower speed / leader speed below which it "stalls"
     arm_ratio: float = 0.85  # ... above which it is "moving with the leader"
     approach_clearance: float = 0.035  # m above the highest possible object top
+    # --- the follower's own descent (start_watch / watch_own_descent, follower_at_rest)
+    # m: watched once the follower has gone this far down from where it was at rest (6 encoder
+    # steps at the TCP: a movement anyone sees, past the quantisation of the reading); from then on
+    # the speed it keeps is its own descent speed, whatever lag and sag the servos give it
+    arm_drop: float = 0.003
+    # stalled when its speed over the window falls below this fraction of its mean descent speed
+    # since it armed: "visibly slowed to half". Chosen between what contact does and what the
+    # reading's quantisation does: contact with an object much stiffer than the servo (foam, the
+    # locked bottle) slows it to ~1/3 or less (series springs k_z / (k_z + k_object), k_z the
+    # servo's vertical stiffness, 500-1300 N/m in the cue report); one encoder step (~0.5 mm) in
+    # the 180 ms window is ~3 mm/s, a quarter of the slowest steady descent seen (~10 mm/s)
+    slowdown_ratio: float = 0.5
+    # m/s: the follower "at rest" to the eye (< 1 mm over the 200 ms window; two encoder steps
+    # in the window still read as rest, tremor of 0.3 mm too)
+    rest_speed: float = 0.006
     # --- variation (off by default; HUMAN_VARIATION holds the documented values)
     # per-episode factor U(1 - s, 1 + s) on every *_speed / *_depth draw: people move and press
     # differently from one try to the next (the issue asks for it; 0.25 a judgement, not measured)
@@ -139,6 +160,7 @@ class ScriptedTeleop:
                                f, (WINDOW + self.max_delay, 3)).astype(jnp.float32),
                            armed=jnp.bool_(False), notice_tick=jnp.int32(-1),
                            anchor=f.astype(jnp.float32),
+                           watch_tick=jnp.int32(-1), watch_pos=f.astype(jnp.float32),
                            params=self.vary(jax.random.fold_in(rng, 0x7EA),
                                             self.draw_params(rng)))
 
@@ -203,3 +225,49 @@ class ScriptedTeleop:
     def reset_watch(self, ts: TeleopState, cond) -> TeleopState:
         return ts.replace(armed=jnp.where(cond, False, ts.armed),
                           notice_tick=jnp.where(cond, -1, ts.notice_tick))
+
+    def follower_at_rest(self, ts: TeleopState) -> jax.Array:
+        """The follower is seen at rest (speed over the window below `rest_speed`)."""
+        return jnp.linalg.norm(self.follower_velocity(ts)) < self.config.rest_speed
+
+    def lift_until_seen(self, ts: TeleopState, z_min, speed) -> jax.Array:
+        """The leader's TCP target raised by `speed` * dt where the follower is seen below height
+        `z_min` (a glance), else where it is: pull up until the follower is seen high enough."""
+        low = ts.follower_hist[-3:, 2].mean() < z_min
+        return ts.tcp.at[2].add(jnp.where(low, speed * self.dt, 0.0))
+
+    def start_watch(self, ts: TeleopState, cond) -> TeleopState:
+        """Where `cond` holds: a descent begins now; `watch_own_descent` judges it from the
+        follower's position now (a glance: the last three samples of the view)."""
+        seen = ts.follower_hist[-3:].mean(0)
+        return ts.replace(watch_tick=jnp.where(cond, ts.tick, ts.watch_tick),
+                          watch_pos=jnp.where(cond, seen, ts.watch_pos),
+                          armed=jnp.where(cond, False, ts.armed),
+                          notice_tick=jnp.where(cond, -1, ts.notice_tick))
+
+    def watch_own_descent(self, ts: TeleopState) -> tuple[TeleopState, jax.Array]:
+        """Stall detector of a descent begun by `start_watch`, judged by the follower alone, as a
+        person watching it would: armed once it has gone `arm_drop` down from where it started;
+        from `WINDOW` ticks after that, stalled when its speed over the window falls below
+        `slowdown_ratio` of its mean descent speed since it armed; `ts.anchor` is set to where it
+        was seen then. Returns the state and whether the operator reacts now (stall seen +
+        reaction time passed), as `watch_descent`."""
+        c = self.config
+        seen = ts.follower_hist[-3:].mean(0)
+        arm_now = (ts.watch_tick >= 0) & ~ts.armed & (ts.watch_pos[2] - seen[2] >= c.arm_drop)
+        watch_tick = jnp.where(arm_now, ts.tick, ts.watch_tick)
+        watch_pos = jnp.where(arm_now, seen, ts.watch_pos)
+        armed = ts.armed | arm_now
+        since = ts.tick - watch_tick
+        mean_down = (watch_pos[2] - seen[2]) / (jnp.maximum(since, 1) * self.dt)
+        down = -self.follower_velocity(ts)[2]
+        stall = armed & (since >= WINDOW) & (down < c.slowdown_ratio * mean_down)
+        first = (ts.notice_tick < 0) & stall
+        notice = jnp.where(first, ts.tick, ts.notice_tick)
+        # the reaction time runs from the event: seen `view_delay` late, that much of it has
+        # passed when the stall is seen (event to response: max(reaction, view delay), the 150-250
+        # ms of a human's visual reaction with HUMAN_VARIATION, not their sum)
+        wait = ts.params["reaction_ticks"] - ts.params.get("view_delay", 0)
+        react = (notice >= 0) & (ts.tick - notice >= wait)
+        return ts.replace(armed=armed, notice_tick=notice, watch_tick=watch_tick,
+                          watch_pos=watch_pos, anchor=jnp.where(first, seen, ts.anchor)), react
