@@ -1,7 +1,8 @@
 """The realism options of the tasks, all off by default (issue #14, items 3-5): board wipe's
 marker-removal model, camera-like env_state (pose noise, plug_insert without the live lean) and
 varied scripted operators. Fast checks on resets and pure functions; one slow check that every
-task's operator still succeeds with the human variation on."""
+task's operator still succeeds with the human variation on (foam_stop and bottle_press with the
+motor-model servos and camera-like env_state as well, and their leader replays)."""
 
 import jax
 import jax.numpy as jnp
@@ -9,8 +10,9 @@ import numpy as np
 import pytest
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
-from sim import cue, seeds
+from sim import cue, seeds, servo
 from sim.tasks import TASKS, make
+from sim.tasks.base import CAMERA_POSE_NOISE
 from sim.tasks.teleop import HUMAN_VARIATION
 
 N_RESETS = 400
@@ -126,11 +128,24 @@ def test_operator_variation_is_off_by_default_and_draws_per_episode():
         task.make_teleop(view_delay_s=(0.3, 0.1))
 
 
+# Tasks whose operators are checked under the realistic settings the study means to default to:
+# the motor-model servos and camera-like env_state on top of the varied operator (issue #14, item
+# 5: operator >= 90 %, leader replay >= 95 %; measured on 96 episodes per setting and task, in
+# the commit that set these operators)
+REALISTIC = {"foam_stop": {"servo": servo.preset("xm_motor"), **CAMERA_POSE_NOISE},
+             "bottle_press": {"servo": servo.preset("xm_motor"), **CAMERA_POSE_NOISE}}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_varied_operator_still_succeeds(name):
     n = 10
-    task = make(name)
+    task = make(name, **REALISTIC.get(name, {}))
     program = cue.CueProgram(task, teleop=task.make_teleop(**HUMAN_VARIATION))
-    eps = program.run(seeds.record_keys(11, n))
+    keys = seeds.record_keys(11, n)
+    eps = program.run(keys)
     assert eps.success.mean() >= 0.9, (eps.success, eps.modes)
+    if name in REALISTIC:  # every hidden mode met, and the leader replayed open loop succeeds
+        assert set(eps.modes.tolist()) == set(range(len(task.mode_names))), eps.modes
+        replay = program.run(keys, eps.leader, run_id=1)  # same compiled program, fresh noise
+        assert replay.success.mean() >= 0.95, (replay.success, eps.success, eps.modes)
