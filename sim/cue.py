@@ -1,8 +1,8 @@
 """The cue report: what the leader-follower lag and the effort reading carry, per task, no training.
 
-    python -m sim.cue --task foam_stop board_wipe [--episodes 8] [--servo sysid_p xm_motor]
+    python -m sim.cue --task foam_stop board_wipe [--episodes 8] [--servo xm_motor sysid_p]
                       [--sweep position_p_gain=400,800,1600] [--out DIR] [--seed 0]
-                      [--variation] [--camera]
+                      [--exact-operator] [--exact-perception]
 
 For each task and servo preset (sim.servo.PRESETS) the scripted operator (sim.tasks.teleop) records
 demonstrations through the task API; the same worlds are then replayed open loop with, as the
@@ -15,10 +15,13 @@ joint velocity added. The servo's static stiffness at the demo's contact pose: d
 of the law mapped through the TCP Jacobian, (J K^-1 J^T)^-1, in N/m. A verdict per task: can a
 policy that commands follower states succeed, and which signal would it need.
 
-`--variation` records the demonstrations with varied operators (sim.tasks.teleop.HUMAN_VARIATION),
-`--camera` gives the tasks camera-like env_state (sim.tasks.base.CAMERA_POSE_NOISE, plug_insert's
-initial lean only). Where a task reports `wiped` (board_wipe's marker removal, the paper's
-criterion) its rates stand beside `success` and a second verdict judges by it.
+The tasks run as the project's defaults have them: operators with human variation
+(sim.tasks.teleop.TeleopConfig) and camera-like env_state (TaskConfig.pose_noise_*, plug_insert's
+lean at reset only). For comparison, `--exact-operator` records the demonstrations with the
+deterministic operator (sim.tasks.teleop.EXACT_OPERATOR) and `--exact-perception` gives the tasks
+perfect perception (sim.tasks.base.EXACT_POSE, plug_insert's live lean: leaks no camera gives).
+Where a task reports `wiped` (board_wipe's marker removal, the paper's criterion) its rates stand
+beside `success` and a second verdict judges by it.
 
 `--sweep PARAM=v1,v2,...` repeats demonstrations and replays for each value of one field of the
 first `--servo` preset (e.g. position_p_gain, friction_scale) or of the task config (a compliance:
@@ -53,8 +56,8 @@ from sim import seeds
 from sim import servo as servo_lib
 from sim.report import wilson_interval
 from sim.tasks import TASKS, make
-from sim.tasks.base import CAMERA_POSE_NOISE
-from sim.tasks.teleop import HUMAN_VARIATION
+from sim.tasks.base import EXACT_POSE
+from sim.tasks.teleop import EXACT_OPERATOR
 
 REPLAYS = ("leader", "follower", "follower_shifted")
 VARIANTS = ("demo",) + REPLAYS
@@ -291,20 +294,19 @@ def verdict(result: dict, outcome: str = "success") -> str:
 
 
 # ------------------------------------------------------------------------------------ running
-def task_options(task_name: str, camera: bool) -> dict:
-    """Task-config overrides of the camera-like observation: the documented pose error and, where
-    the task has it, only the initial lean estimate (plug_insert)."""
-    if not camera:
+def task_options(task_name: str, exact_perception: bool) -> dict:
+    """Task-config overrides of perfect perception, for comparison (none by default): the exact
+    pose and, where the task has it, the live lean (plug_insert)."""
+    if not exact_perception:
         return {}
     fields = {f.name for f in dataclasses.fields(TASKS[task_name].config_class)}
-    return {**CAMERA_POSE_NOISE, **({"lean_observation": "initial"}
-                                    if "lean_observation" in fields else {})}
+    return {**EXACT_POSE, **({"lean_observation": "live"} if "lean_observation" in fields else {})}
 
 
-def cue_task(task, keys, *, variation: bool = False, progress=print) -> dict:
+def cue_task(task, keys, *, exact_operator: bool = False, progress=print) -> dict:
     """Demonstrations, the three replays and the analysis of one task configuration
-    (`variation`: the scripted operator with HUMAN_VARIATION)."""
-    program = CueProgram(task, task.make_teleop(**(HUMAN_VARIATION if variation else {})))
+    (`exact_operator`: the scripted operator without variation, EXACT_OPERATOR)."""
+    program = CueProgram(task, task.make_teleop(**(EXACT_OPERATOR if exact_operator else {})))
     scfg = task.config.servo
     progress(f"  demonstrations ({len(keys)} episodes; the first call compiles the program) ...")
     demo = program.run(keys, run_id=0)
@@ -411,7 +413,7 @@ def _with_value(obj, param: str, value: float):
 
 def sweep_task(task_name: str, servo_cfg, where: str, param: str, values, keys, *,
                base_result: dict | None = None, task_overrides: dict | None = None,
-               variation: bool = False, progress=print) -> list[dict]:
+               exact_operator: bool = False, progress=print) -> list[dict]:
     """Demonstrations and replays for each value of one parameter (one compile each; a value
     that leaves the configuration as it was reuses `base_result`)."""
     rows = []
@@ -428,7 +430,7 @@ def sweep_task(task_name: str, servo_cfg, where: str, param: str, values, keys, 
         else:
             progress(f"[bold]{task_name}[/bold] sweep {param}={value:g}")
             res = cue_task(make(task_name, servo=scfg, **{**(task_overrides or {}), **overrides}),
-                           keys, variation=variation, progress=progress)
+                           keys, exact_operator=exact_operator, progress=progress)
         rows.append({"value": value, **{k: v for k, v in res.items() if k != "_traces"}})
     return rows
 
@@ -524,18 +526,21 @@ class Args:
     """Task name(s) (sim.tasks.TASKS)."""
     episodes: int = 8
     """Episodes per task (one batch; at most 64 on a CPU)."""
-    servo: tuple[str, ...] = ("sysid_p", "xm_motor")
-    """Servo preset(s) (sim.servo.PRESETS); a sweep varies the first."""
+    servo: tuple[str, ...] = ("xm_motor", "sysid_p")
+    """Servo preset(s) (sim.servo.PRESETS; xm_motor is the tasks' default); a sweep varies the
+    first."""
     sweep: str | None = None
     """PARAM=v1,v2,...: a field of the first servo preset or of the task config."""
     out: str | None = None
     """Results folder; default runs/cue-<date>."""
     seed: int = 0
     """Root seed of the episodes' reset keys (< 2**20, the recording range)."""
-    variation: bool = False
-    """Operators with human variation (sim.tasks.teleop.HUMAN_VARIATION)."""
-    camera: bool = False
-    """Camera-like env_state: the documented pose error, plug_insert's initial lean only."""
+    exact_operator: bool = False
+    """The deterministic scripted operator, for comparison: no human variation
+    (sim.tasks.teleop.EXACT_OPERATOR)."""
+    exact_perception: bool = False
+    """Perfect perception, for comparison: env_state poses without the camera-like error and
+    plug_insert's live lean (leaks no camera gives)."""
 
 
 def _versions() -> dict:
@@ -641,8 +646,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for name in args.servo:
             console.print(f"[bold]{task_name}[/bold] with servo preset {name}")
             results[name] = cue_task(make(task_name, servo=servo_lib.preset(name),
-                                          **task_options(task_name, args.camera)), keys,
-                                     variation=args.variation,
+                                          **task_options(task_name, args.exact_perception)),
+                                     keys, exact_operator=args.exact_operator,
                                      progress=console.print)
         report["tasks"][task_name] = results
         figures.append(plot_task(task_name, results, out / f"cue_{task_name}.png"))
@@ -651,8 +656,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
             where, param, values = parse_sweep(args.sweep, task_name, base)
             rows = sweep_task(task_name, base, where, param, values, keys,
                               base_result=results[args.servo[0]],
-                              task_overrides=task_options(task_name, args.camera),
-                              variation=args.variation, progress=console.print)
+                              task_overrides=task_options(task_name, args.exact_perception),
+                              exact_operator=args.exact_operator, progress=console.print)
             report["sweeps"][task_name] = {"param": param, "of": where, "servo": args.servo[0],
                                            "rows": rows}
             figures.append(plot_sweep(task_name, param, rows, out / f"sweep_{task_name}_{param}.png"))

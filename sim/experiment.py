@@ -21,11 +21,12 @@ earlier invocation already saved their rollouts; then write into one results fol
     experiment.json       settings, provenance (commit, versions, device), work and timings, per chunk
 
 Settings (sim.sweep): `--task-set FIELD=VALUE` changes the task configs of the whole study (e.g.
-`servo=xm_motor`), `--config-set FIELD=VALUE` the training configs (e.g. `model.hidden_dim=512`),
-`--sweep FIELD=V1,V2,...` adds one study point per value (its own datasets, runs and evaluations)
-for `--sweep-tasks` x `--sweep-variants`: a task-config field (`servo.position_p_gain=400,800,1600`,
-`servo.current_noise=x0,x1,x3`, `servo.latency_ticks=0,1`, `stiffness=1500,3000,6000`) or
-`demos=20,50,100`. A value that gives the base study's settings is the base study's point.
+`servo=sysid_p`, the sysID P law instead of the default motor model), `--config-set FIELD=VALUE`
+the training configs (e.g. `model.hidden_dim=512`), `--sweep FIELD=V1,V2,...` adds one study point
+per value (its own datasets, runs and evaluations) for `--sweep-tasks` x `--sweep-variants`: a
+task-config field (`servo.position_p_gain=400,800,1600`, `servo.current_noise=x0,x1,x3`,
+`servo.latency_ticks=0,1`, `stiffness=1500,3000,6000`) or `demos=20,50,100`. A value that gives
+the base study's settings is the base study's point.
 
 Chunks (`--chunk-minutes`, default 10): one invocation works for at most that long, so the study
 fits one GPU lease after another. Training stops at the limit with a checkpoint of every run;
@@ -145,7 +146,7 @@ class Args:
     """Start a task's recording, training and evaluation only when all of it fits the time left
     (checkpoints are not kept between chunks, e.g. on a GPU lease)."""
     task_set: tuple[str, ...] = ()
-    """FIELD=VALUE settings of every task config (sim.sweep), e.g. servo=xm_motor."""
+    """FIELD=VALUE settings of every task config (sim.sweep), e.g. servo=sysid_p."""
     config_set: tuple[str, ...] = ()
     """FIELD=VALUE settings of every training config, e.g. model.hidden_dim=512 train.lr=1e-4."""
     sweep: tuple[str, ...] = ()

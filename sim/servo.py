@@ -4,14 +4,15 @@ The follower's joints are torque motors in the MJCF; this module closes the loop
 firmware does, so that the effort reading is a current-like motor torque and not a copy of the
 tracking error. Two laws, each a named preset (`preset(name)`, `PRESETS`):
 
-``"sysid_p"`` (`ServoConfig`, today's default): a P (optional I, anti-windup clamp) torque law with
+``"sysid_p"`` (`ServoConfig`, for comparison): a P (optional I, anti-windup clamp) torque law with
 the system-identified ALOHA follower gains [N*m/rad] and torque limits [N*m] (MuJoCo Menagerie
 aloha.xml, BSD-3-Clause); the gripper values follow its finger servo (2000 N/m) mapped through the
 0.025625 m/rad finger coupling.
 
-``"xm_motor"`` (`MotorServoConfig`): the X-series position controller as the ROBOTIS e-manual
-writes it, driving a DC motor model of the XM540-W270 / XM430-W350, so that stall torque, no-load
-speed, stiffness and Present Current all follow from the datasheet figures:
+``"xm_motor"`` (`MotorServoConfig`, the tasks' default `TaskConfig.servo`): the X-series position
+controller as the ROBOTIS e-manual writes it, driving a DC motor model of the XM540-W270 /
+XM430-W350, so that stall torque, no-load speed, stiffness and Present Current all follow from the
+datasheet figures:
 
 * Goal and Present Position in pulses (4096 per revolution); Position P Gain in firmware units,
   K_P = P / 128, output in PWM units (885 = 100 %), clipped at PWM Limit;

@@ -1,6 +1,7 @@
 """Settings by dotted name, as the study's command line writes them, and sweeps over them.
 
-    python -m sim.experiment --task-set servo=xm_motor --sweep servo.position_p_gain=400,800,1600
+    python -m sim.experiment --sweep servo.position_p_gain=400,800,1600
+    python -m sim.experiment --task-set servo=sysid_p --sweep servo.latency_ticks=0,1
     python -m sim.experiment --sweep servo.current_noise=x0,x1,x3 --sweep demos=20,50,100
     python -m sim.experiment --config-set model.hidden_dim=16 train.val_every=10
 
@@ -10,8 +11,8 @@ writes it) means `servo.<field>`. A VALUE is parsed by the type of the value it 
 
 * a number (`400`, `0.5`), or `xK`: K times the value it replaces (`x0`, `x3`: current noise ×0 /
   ×3). A per-joint field (a tuple of 7) takes one number for every joint or `xK` for each;
-* `true` / `false` for a flag; a preset name for `servo` (sim.servo.PRESETS: `sysid_p`,
-  `xm_motor`);
+* `true` / `false` for a flag; a preset name for `servo` (sim.servo.PRESETS: `xm_motor`, the
+  tasks' default, or `sysid_p`);
 * the config's own checks apply (`servo.latency_ticks=2` is refused: the bus model has 0 or 1).
 
 `demos` is the study's own setting (demonstrations per dataset), not a config field: sweeps
@@ -98,7 +99,9 @@ def assign(obj, path: str, text: str, *, what: str):
         preset = f", preset {servo_lib.preset_name(obj)}" if isinstance(
             obj, servo_lib.ServoConfig | servo_lib.MotorServoConfig) else ""
         hint = (" (the motor model's fields, e.g. position_p_gain, come with --task-set "
-                "servo=xm_motor)" if isinstance(obj, servo_lib.ServoConfig) else "")
+                "servo=xm_motor)" if isinstance(obj, servo_lib.ServoConfig) else
+                " (the P law's fields, e.g. kp, come with --task-set servo=sysid_p)"
+                if isinstance(obj, servo_lib.MotorServoConfig) else "")
         raise SettingError(f"{what}: {type(obj).__name__}{preset} has no field {head!r}; its "
                            f"fields: {', '.join(_fields(obj))}{hint}")
     old = getattr(obj, head)

@@ -60,10 +60,6 @@ class State:
     info: dict[str, Any]
 
 
-# The documented camera-like pose error (TaskConfig.pose_noise_*): make(name, **CAMERA_POSE_NOISE)
-CAMERA_POSE_NOISE = {"pose_noise_episode": (0.003, 0.017), "pose_noise_step": (0.001, 0.005)}
-
-
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
     ctrl_dt: float = 0.02  # 50 Hz, as the ALOHA teleop / policy loop
@@ -71,19 +67,20 @@ class TaskConfig:
     episode_seconds: float = 6.0
     solver_iterations: int = 4  # capped: under vmap the solver runs until the slowest world converges
     ls_iterations: int = 8
-    servo: servo_lib.ServoConfig = servo_lib.ServoConfig()
+    # The servo law (sim/servo.py PRESETS): the X-series motor model; servo=servo.preset("sysid_p")
+    # (--task-set servo=sysid_p, sim.cue --servo sysid_p) is the sysID P law, for comparison
+    servo: servo_lib.ServoLaw = servo_lib.MotorServoConfig()
     start_tcp: tuple[float, float, float] = (0.25, 0.0, 0.20)  # leader start, tool pointing down
     start_tcp_noise: float = 0.01  # m, uniform per axis
     camera_names: tuple[str, ...] = ()
-    # Camera-like error of env_state's planar pose (x, y, yaw), std (position [m], yaw [rad]); off
-    # by default. Per episode: the estimate of a static object from one camera is off by a fixed
-    # amount for the whole episode (extrinsic calibration and the detector's bias dominate, and
-    # successive frames of a still scene repeat them), so this is the realistic main term; per
-    # step: frame-to-frame jitter on top. The "a few mm, ~1 deg" -> (0.003, 0.017) per
-    # episode, (0.001, 0.005) per step as documented values (judgement, not measured on a camera).
-    # (CAMERA_POSE_NOISE below holds those values)
-    pose_noise_episode: tuple[float, float] = (0.0, 0.0)
-    pose_noise_step: tuple[float, float] = (0.0, 0.0)
+    # Camera-like error of env_state's planar pose (x, y, yaw), std (position [m], yaw [rad]);
+    # EXACT_POSE below turns it off, for comparison. Per episode: the estimate of a static object
+    # from one camera is off by a fixed amount for the whole episode (extrinsic calibration and the
+    # detector's bias dominate, and successive frames of a still scene repeat them), so this is the
+    # realistic main term; per step: frame-to-frame jitter on top. The "a few mm, ~1 deg"
+    # -> (0.003, 0.017) per episode, (0.001, 0.005) per step (judgement, not measured on a camera).
+    pose_noise_episode: tuple[float, float] = (0.003, 0.017)
+    pose_noise_step: tuple[float, float] = (0.001, 0.005)
 
     def __post_init__(self):
         if min(self.pose_noise_episode + self.pose_noise_step) < 0:
@@ -93,6 +90,11 @@ class TaskConfig:
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(
                 f"ctrl_dt ({self.ctrl_dt}) must be a whole multiple of sim_dt ({self.sim_dt})")
+
+
+# The noise-free env_state pose, for comparison and for tests of a mechanism that needs the exact
+# pose: make(name, **EXACT_POSE)
+EXACT_POSE = {"pose_noise_episode": (0.0, 0.0), "pose_noise_step": (0.0, 0.0)}
 
 
 class ContactTask:

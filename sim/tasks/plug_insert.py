@@ -17,12 +17,12 @@ the force comes from the position servos' tracking error (the implicit leader-fo
 
 Randomised per episode: the socket's planar pose (x, y, yaw) and the initial lean, |lean| in
 `tilt_range` with a random side (the mode, observable). env_state = (x, y, yaw, lean). The lean
-is the live hinge angle by default (`lean_observation="live"`, today's behaviour: exact, every
-step); `lean_observation="initial"` gives the lean at reset instead, the one estimate a camera
+is the lean at reset (`lean_observation="initial"`, the default), the one estimate a camera
 makes of a still plug before the gripper reaches it (once the fingers are on it they hide it from
-the top camera). The scripted operator reads the same env_state, so with "initial" it judges
-"upright" from where the follower's pads are (its second rule) and its retry side from the
-initial lean.
+the top camera); `lean_observation="live"` gives the exact live hinge angle every step instead, a
+leak no camera gives, kept for comparison only. The scripted operator reads the same env_state, so
+with "initial" it judges "upright" from where the follower's pads are (its second rule) and its
+retry side from the initial lean.
 
 Success: inserted (depth >= `insert_depth` with |lean| < `upright_tol`). The paper counts a
 rollout as one or two press attempts, so the task counts attempts: an attempt starts when the
@@ -73,7 +73,7 @@ class PlugInsertConfig(base.TaskConfig):
     engage_depth: float = 0.0005  # m of travel at which the pins engage
     insert_depth: float = 0.010  # m (seated is 0.014)
     attempt_release: float = 0.01  # m above the top that ends a press attempt
-    lean_observation: str = "live"  # env_state's lean: "live" (hinge angle) or "initial" (at reset)
+    lean_observation: str = "initial"  # env_state's lean: "initial" (at reset) or "live" (a leak)
 
     def __post_init__(self):
         super().__post_init__()

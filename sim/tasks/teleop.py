@@ -13,13 +13,13 @@ implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...)
 their task's `teleop_class`. Helpers: `follower_tcp`, `follower_velocity`, `watch_descent`,
 `enter`, `move_toward`.
 
-Operator variation (all off by default; `HUMAN_VARIATION` sets the documented values, e.g.
-`task.make_teleop(**HUMAN_VARIATION)`): per-episode scale factors on every drawn speed
-(`*_speed`) and depth (`*_depth`) parameter, physiological tremor on the TCP command, a
-per-episode wrist orientation offset, and a view delay (the operator acts on what the follower did
-`view_delay` ago: the delay of seeing the arm, on top of each script's reaction time after a
-noticed event). Their draws come from keys folded out of the episode's operator key, so switching
-them on leaves every other draw of the episode as it was.
+Operator variation (on by default, at the documented values of TeleopConfig; `EXACT_OPERATOR`
+turns it off for comparison, `task.make_teleop(**EXACT_OPERATOR)`): per-episode scale factors on
+every drawn speed (`*_speed`) and depth (`*_depth`) parameter, physiological tremor on the TCP
+command, a per-episode wrist orientation offset, and a view delay (the operator acts on what the
+follower did `view_delay` ago: the delay of seeing the arm, on top of each script's reaction time
+after a noticed event). Their draws come from keys folded out of the episode's operator key, so
+switching them off leaves every other draw of the episode as it was.
 """
 
 from __future__ import annotations
@@ -59,26 +59,27 @@ class TeleopConfig:
     stall_ratio: float = 0.35  # follower speed / leader speed below which it "stalls"
     arm_ratio: float = 0.85  # ... above which it is "moving with the leader"
     approach_clearance: float = 0.035  # m above the highest possible object top
-    # --- variation (off by default; HUMAN_VARIATION holds the documented values)
+    # --- variation (EXACT_OPERATOR below turns all of it off)
     # per-episode factor U(1 - s, 1 + s) on every *_speed / *_depth draw: people move and press
     # differently from one try to the next (the issue asks for it; 0.25 a judgement, not measured)
-    speed_spread: float = 0.0
-    depth_spread: float = 0.0
+    speed_spread: float = 0.25
+    depth_spread: float = 0.25
     # TCP tremor amplitude [m] per axis at a per-episode frequency in 8-12 Hz, the band of
-    # physiological hand tremor (Elble & Koller, "Tremor", 1990); the amplitude (0.3 mm in
-    # HUMAN_VARIATION) is a judgement for a hand guiding a leader arm, not a measurement
-    tremor: float = 0.0
+    # physiological hand tremor (Elble & Koller, "Tremor", 1990); the amplitude (0.3 mm) is a
+    # judgement for a hand guiding a leader arm, not a measurement
+    tremor: float = 0.0003
     # std [rad] of a per-episode offset of the wrist_angle and wrist_rotate commands (~1 deg: the
     # tool held not exactly vertical)
-    wrist_jitter: float = 0.0
+    wrist_jitter: float = 0.017
     # range [s] of the per-episode view delay: a human's visuomotor delay, 150-250 ms (the issue;
     # simple visual reaction times are of this order)
-    view_delay_s: tuple[float, float] = (0.0, 0.0)
+    view_delay_s: tuple[float, float] = (0.15, 0.25)
 
 
-# Documented human values of the variation options (sources in the field comments of TeleopConfig).
-HUMAN_VARIATION = {"speed_spread": 0.25, "depth_spread": 0.25, "tremor": 0.0003,
-                   "wrist_jitter": 0.017, "view_delay_s": (0.15, 0.25)}
+# The deterministic operator (no variation), for comparison and for tests of a mechanism that needs
+# it: task.make_teleop(**EXACT_OPERATOR)
+EXACT_OPERATOR = {"speed_spread": 0.0, "depth_spread": 0.0, "tremor": 0.0, "wrist_jitter": 0.0,
+                  "view_delay_s": (0.0, 0.0)}
 
 
 def move_toward(cur, goal, max_step):

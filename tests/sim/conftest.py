@@ -10,6 +10,8 @@ import pytest
 import sim  # noqa: F401  (XLA_FLAGS before jax initialises)
 from sim.record import get_demo_runner
 from sim.seeds import record_keys
+from sim.tasks import make
+from sim.tasks.base import EXACT_POSE
 
 BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)
 SEED = 2024
@@ -33,12 +35,17 @@ def demos():
 
 @pytest.fixture(scope="session")
 def resets():
-    """Per task: jitted vmapped reset over many keys (cheap: no physics step inside)."""
+    """Per task: jitted vmapped reset over many keys (cheap: no physics step inside). The task has
+    the exact env_state pose (EXACT_POSE): these tests check where the world puts things against
+    what env_state says; the camera-like error has its own test (test_options)."""
     cache = {}
+    tasks = {}
 
     def get(name, n=300):
         if (name, n) not in cache:
-            task = get_demo_runner(name, BATCH).task
+            if name not in tasks:
+                tasks[name] = make(name, **EXACT_POSE)
+            task = tasks[name]
             states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(7), n))
             cache[(name, n)] = (task, states)
         return cache[(name, n)]

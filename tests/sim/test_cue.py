@@ -10,11 +10,12 @@ import json
 import mujoco
 import numpy as np
 import pytest
+import tyro
 
 from actjax.cli import entry_point
 from sim import cue, servo
 from sim.servo import TWO_PI
-from sim.tasks import make
+from sim.tasks import TASKS, make
 
 TICK = TWO_PI / 4096
 
@@ -157,11 +158,20 @@ def test_wiped_is_a_rate_beside_success_and_gets_its_own_verdict():
     assert cue.verdict(result, "wiped").startswith("yes")
 
 
-def test_camera_option_gives_pose_noise_and_the_initial_lean_where_there_is_one():
-    assert cue.task_options("board_wipe", camera=False) == {}
+def test_exact_perception_gives_the_exact_pose_and_the_live_lean_where_there_is_one():
+    assert cue.task_options("board_wipe", exact_perception=False) == {}  # the defaults: camera-like
     board, plug = cue.task_options("board_wipe", True), cue.task_options("plug_insert", True)
-    assert "lean_observation" not in board and plug["lean_observation"] == "initial"
-    assert make("plug_insert", **plug).config.pose_noise_episode == board["pose_noise_episode"] != (0, 0)
+    assert "lean_observation" not in board and plug["lean_observation"] == "live"
+    exact, default = TASKS["plug_insert"].config_class(**plug), TASKS["plug_insert"].default_config()
+    assert exact.pose_noise_episode == exact.pose_noise_step == (0, 0) != default.pose_noise_episode
+
+
+def test_the_exact_options_are_flags_and_both_presets_stay_by_name():
+    args = tyro.cli(cue.Args, args=["--exact-operator", "--exact-perception", "--servo", "sysid_p"])
+    assert args.exact_operator and args.exact_perception and args.servo == ("sysid_p",)
+    default = tyro.cli(cue.Args, args=[])
+    assert not default.exact_operator and not default.exact_perception
+    assert default.servo[0] == servo.preset_name(TASKS["foam_stop"].default_config().servo) == "xm_motor"
 
 
 @pytest.mark.slow

@@ -1,7 +1,8 @@
-"""The realism options of the tasks, all off by default (issue #14, items 3-5): board wipe's
+"""The realism options of the tasks, the project's defaults (issue #14, items 3-5): board wipe's
 marker-removal model, camera-like env_state (pose noise, plug_insert without the live lean) and
-varied scripted operators. Fast checks on resets and pure functions; one slow check that every
-task's operator still succeeds with the human variation on."""
+varied scripted operators, each with its exact counterpart for comparison (EXACT_POSE,
+lean_observation="live", EXACT_OPERATOR). Fast checks on configs, resets and pure functions (the
+operators' success under the defaults is each task's own demo test)."""
 
 import jax
 import jax.numpy as jnp
@@ -9,9 +10,10 @@ import numpy as np
 import pytest
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
-from sim import cue, seeds
+from sim import servo
 from sim.tasks import TASKS, make
-from sim.tasks.teleop import HUMAN_VARIATION
+from sim.tasks.base import EXACT_POSE
+from sim.tasks.teleop import EXACT_OPERATOR
 
 N_RESETS = 400
 
@@ -68,16 +70,30 @@ def test_scripted_wipes_remove_the_marking(demos):
     assert m["wiped"].mean() >= 0.9, m["ink_removed"]
 
 
+# ---------------------------------------------------------------------- the defaults
+def test_the_defaults_are_the_realistic_settings():
+    """Issue 14: every command runs the motor-model servos, camera-like env_state and varied
+    operators unless asked otherwise; a later edit must not silently revert them."""
+    for name, cls in TASKS.items():
+        cfg = cls.default_config()
+        assert servo.preset_name(cfg.servo) == "xm_motor", name
+        assert min(cfg.pose_noise_episode) > 0 and min(cfg.pose_noise_step) > 0, name
+        op = cls.teleop_class.config_class()  # the task's operator: human variation on
+        assert min(op.speed_spread, op.depth_spread, op.tremor, op.wrist_jitter, *op.view_delay_s) > 0, name
+    assert TASKS["plug_insert"].default_config().lean_observation == "initial"
+    assert all(np.all(np.asarray(v) == 0) for v in EXACT_OPERATOR.values())  # the comparison
+
+
 # ---------------------------------------------------------------------- camera-like env_state
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_pose_noise_has_its_std_and_is_off_by_default(name):
-    exact = _resets(make(name))
+def test_pose_noise_has_its_std_and_exact_pose_turns_it_off(name):
+    exact = _resets(make(name, **EXACT_POSE))
     assert "pose_error" not in exact.info
     pose = np.asarray(exact.obs["env_state"])[:, :3]
     truth = np.asarray(exact.info["pose"])
-    np.testing.assert_array_equal(pose, truth)  # default: the exact pose
-    std = (0.003, 0.017)
-    noisy = _resets(make(name, pose_noise_episode=std))
+    np.testing.assert_array_equal(pose, truth)  # EXACT_POSE: the exact pose
+    std = TASKS[name].default_config().pose_noise_episode
+    noisy = _resets(make(name, pose_noise_step=(0.0, 0.0)))  # the per-episode term alone
     err = np.asarray(noisy.obs["env_state"])[:, :3] - np.asarray(noisy.info["pose"])
     np.testing.assert_allclose(err.std(0), [std[0], std[0], std[1]], rtol=0.15)
     np.testing.assert_allclose(err, np.asarray(noisy.info["pose_error"])[:, :3], atol=1e-6)
@@ -85,8 +101,8 @@ def test_pose_noise_has_its_std_and_is_off_by_default(name):
     np.testing.assert_array_equal(np.asarray(noisy.info["pose"]), truth)
 
 
-def test_plug_lean_can_be_the_initial_estimate_only():
-    live, initial = make("plug_insert"), make("plug_insert", lean_observation="initial")
+def test_plug_lean_is_the_initial_estimate_and_live_is_an_option():
+    initial, live = make("plug_insert"), make("plug_insert", lean_observation="live")
     state = jax.jit(initial.reset)(jax.random.key(1))
     righted = state.data.replace(qpos=state.data.qpos.at[initial._t_q].set(0.0))  # pushed upright
     tilt0 = float(state.info["tilt0"])
@@ -98,24 +114,27 @@ def test_plug_lean_can_be_the_initial_estimate_only():
 
 
 # ---------------------------------------------------------------------- varied operators
-def test_operator_variation_is_off_by_default_and_draws_per_episode():
+def test_operator_variation_is_on_by_default_and_draws_per_episode():
     task = make("board_wipe")
     state = jax.jit(task.reset)(jax.random.key(2))
-    plain = task.make_teleop()
-    varied = task.make_teleop(**HUMAN_VARIATION)
+    plain = task.make_teleop(**EXACT_OPERATOR)
+    varied = task.make_teleop()
+    c = varied.config
     rngs = jax.random.split(jax.random.key(5), 64)
     p0 = jax.vmap(lambda r: plain.init(r, state.obs, state.info["start_cmd"]))(rngs).params
     p1 = jax.vmap(lambda r: varied.init(r, state.obs, state.info["start_cmd"]))(rngs).params
     assert set(p0) == set(plain.draw_params(rngs[0]))  # nothing added with the options off
     ratio = np.asarray(p1["wipe_speed"]) / np.asarray(p0["wipe_speed"])  # same base draws, scaled
-    assert ratio.min() >= 0.75 - 1e-6 and ratio.max() <= 1.25 + 1e-6 and ratio.std() > 0.05
+    s = c.speed_spread
+    assert ratio.min() >= 1 - s - 1e-6 and ratio.max() <= 1 + s + 1e-6 and ratio.std() > 0.05
     np.testing.assert_allclose(np.asarray(p1["descend_speed"]) / np.asarray(p0["descend_speed"]),
                                ratio, rtol=1e-5)  # one speed factor per episode
     depth = np.asarray(p1["push_depth"]) / np.asarray(p0["push_depth"])
-    assert depth.min() >= 0.75 - 1e-6 and depth.max() <= 1.25 + 1e-6
+    assert depth.min() >= 1 - c.depth_spread - 1e-6 and depth.max() <= 1 + c.depth_spread + 1e-6
     assert np.abs(depth - ratio).max() > 0.05  # drawn apart from the speed factor
     delay = np.asarray(p1["view_delay"]) * task.config.ctrl_dt
-    assert delay.min() >= 0.15 - 1e-6 and delay.max() <= 0.25 + 1e-6
+    lo, hi = c.view_delay_s
+    assert delay.min() >= lo - 1e-6 and delay.max() <= hi + 1e-6 and delay.std() > 0
     # tremor and wrist offset reach the command; the plan's target does not carry them
     ts0 = plain.init(rngs[0], state.obs, state.info["start_cmd"])
     ts1 = varied.init(rngs[0], state.obs, state.info["start_cmd"]).replace(tcp=ts0.tcp)
@@ -124,13 +143,3 @@ def test_operator_variation_is_off_by_default_and_draws_per_episode():
     assert 0 < np.abs(diff[:6]).max() < 0.1
     with pytest.raises(ValueError, match="view_delay_s"):
         task.make_teleop(view_delay_s=(0.3, 0.1))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(TASKS))
-def test_varied_operator_still_succeeds(name):
-    n = 10
-    task = make(name)
-    program = cue.CueProgram(task, teleop=task.make_teleop(**HUMAN_VARIATION))
-    eps = program.run(seeds.record_keys(11, n))
-    assert eps.success.mean() >= 0.9, (eps.success, eps.modes)

@@ -1,4 +1,4 @@
-"""The servo presets: today's sysID P law unchanged, and the X-series motor model against its
+"""The servo presets: the sysID P law unchanged, and the X-series motor model against its
 datasheet (stall torque, no-load speed, stiffness, Present Current noise, friction hysteresis).
 No MJX compile here: single-joint rotors in jax and the arm in C MuJoCo."""
 
@@ -18,10 +18,11 @@ DT = 0.004  # the tasks' physics (and firmware) step
 WAIST, SHOULDER, WRIST_ROTATE = 0, 1, 5
 
 
-def test_presets_by_name_and_the_default_is_unchanged():
+def test_presets_by_name_and_the_default_is_the_motor_model():
     assert servo.preset("sysid_p") == servo.ServoConfig()
     assert isinstance(servo.preset("xm_motor"), servo.MotorServoConfig)
-    assert make("foam_stop").config.servo == servo.preset("sysid_p")  # no default switch yet
+    assert make("foam_stop").config.servo == servo.preset("xm_motor")  # issue 14's default
+    assert make("foam_stop", servo=servo.preset("sysid_p")).config.servo == servo.ServoConfig()
     assert servo.preset_name(servo.MotorServoConfig(friction_scale=0.5)) is None
     with pytest.raises(servo.PresetError, match="Did you mean 'xm_motor'"):
         servo.preset("xm_moter")
@@ -29,7 +30,7 @@ def test_presets_by_name_and_the_default_is_unchanged():
         servo.MotorServoConfig(motors=("XM540-W270",) * 6 + ("AX-12",))
 
 
-def test_sysid_preset_reproduces_todays_torques():
+def test_sysid_preset_reproduces_its_original_torques():
     """Torques of the law as it was before the motor model (values printed by that code: P with
     an I term over three substeps, clipped at the torque limits)."""
     cfg = dataclasses.replace(servo.preset("sysid_p"), ki=(50.0,) * 7)

@@ -12,9 +12,11 @@ from sim.tasks import TASKS
 
 def test_task_settings_by_dotted_name_preset_and_multiplier():
     base = TASKS["foam_stop"].default_config()
-    cfg = task_config("foam_stop", [("servo", "xm_motor"), ("servo.position_p_gain", "400")])
+    cfg = task_config("foam_stop", [("servo.position_p_gain", "400")])  # the default motor model
     assert isinstance(cfg.servo, servo_lib.MotorServoConfig)
     assert cfg.servo.position_p_gain == (400.0,) * 7  # one value for every joint
+    cfg = task_config("foam_stop", [("servo", "sysid_p"), ("servo.kp", "100")])  # the P law by name
+    assert isinstance(cfg.servo, servo_lib.ServoConfig) and cfg.servo.kp == (100.0,) * 7
     # a bare servo field means servo.<field> (as sim.cue writes it); xK multiplies the value it replaces
     cfg = task_config("foam_stop", [("current_noise", "x3")])
     assert cfg.servo.current_noise == 3 * base.servo.current_noise
@@ -26,7 +28,9 @@ def test_task_settings_by_dotted_name_preset_and_multiplier():
 
 def test_settings_that_cannot_apply_are_refused_with_the_fix():
     with pytest.raises(SettingError, match=r"no field 'position_p_gain'.*--task-set servo=xm_motor"):
-        task_config("foam_stop", [("servo.position_p_gain", "400")])  # the sysid_p law has kp
+        task_config("foam_stop", [("servo", "sysid_p"), ("servo.position_p_gain", "400")])
+    with pytest.raises(SettingError, match=r"no field 'kp'.*--task-set servo=sysid_p"):
+        task_config("foam_stop", [("servo.kp", "100")])  # the motor model has position_p_gain
     with pytest.raises(SettingError, match="latency_ticks must be 0 or 1"):  # the config's own check
         task_config("foam_stop", [("servo.latency_ticks", "2")])
     with pytest.raises(SettingError, match="not a number"):
@@ -75,11 +79,11 @@ def test_each_swept_value_is_its_own_point_and_the_base_value_is_the_base_study(
 
 
 def test_a_sweep_value_a_sweep_task_cannot_take_is_refused_before_any_work(tmp_path):
-    args = Args(tasks=("foam_stop",), sweep=("servo.position_p_gain=400,800",))
+    args = Args(tasks=("foam_stop",), task_set=("servo=sysid_p",),
+                sweep=("servo.position_p_gain=400,800",))
     with pytest.raises(SettingError, match="servo=xm_motor"):
         study_points(args, tmp_path)
-    args = Args(tasks=("foam_stop",), task_set=("servo=xm_motor",),
-                sweep=("servo.position_p_gain=400,800,1600",))
+    args = Args(tasks=("foam_stop",), sweep=("servo.position_p_gain=400,800,1600",))
     base, [(_, series)] = study_points(args, tmp_path)
     assert [p.folder.name for _, p in series] == ["servo.position_p_gain-400", tmp_path.name,
                                                   "servo.position_p_gain-1600"]
