@@ -1,8 +1,10 @@
 """Emulator joints backed by the MuJoCo ViperX-300s of sim/ (plain C MuJoCo, `mujoco.mj_step`).
 
 The servos' goal positions drive a position law like the firmware's (sim/servo.py's P gains and
-torque limits, applied here in numpy each physics step); the joint current the servos report is
-torque / k_t, so the effort the host reads is the simulated motor torque. A task from sim.tasks
+torque limits, the `sysid_p` preset, applied here in numpy each physics step: the task runs with
+that preset, not with the tasks' default motor model, which is jax code inside the MJX step); the
+joint current the servos report is torque / k_t, so the effort the host reads is the simulated
+motor torque. A task from sim.tasks
 places its objects (its `reset_task` with a seed) and provides the object pose (`env_state`) and
 its success metrics, which the control channel exposes: in the end-to-end test they stand in for a
 perception module and for the experimenter's judgement.
@@ -25,9 +27,14 @@ class MujocoJoints:
         import jax
         import mujoco
 
+        from sim import servo as servo_lib
         from sim import tasks as sim_tasks
 
         self._mujoco = mujoco
+        law = task_overrides.setdefault("servo", servo_lib.preset("sysid_p"))  # the law below
+        if not isinstance(law, servo_lib.ServoConfig):
+            raise ValueError(f"the MuJoCo emulator runs the P law (servo preset sysid_p, "
+                             f"ServoConfig), got a {type(law).__name__}")
         self.task = sim_tasks.make(task, **task_overrides)
         self.m = self.task.mj_model
         self.robot = self.task.robot
