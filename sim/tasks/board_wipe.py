@@ -13,37 +13,42 @@ offset, one of `height_offsets` (the hidden mode: a few mm that a camera does no
 small uniform jitter.
 
 Normal force = board spring stiffness * deflection. The marker stroke runs along the board's x
-axis over [-stroke_half, +stroke_half], split into `n_cells` cells. A cell is wiped when the
-eraser face's centre is over it (within `lateral_tol` of the stroke line) while the normal force is
-above `force_threshold`. Success: at least `coverage_required` of the cells wiped.
+axis over [-stroke_half, +stroke_half], split into `n_cells` cells.
 
-`wiped`, the paper's criterion ("complete removal of the marking or visible streaking along the
-tool path"), is reported beside `success` (which keeps the threshold rule above): a marker-removal
-model. Every cell under the eraser face (cell centre within `ERASER_HALF` of the face centre along
-the stroke, the stroke line within `lateral_tol` of it) accumulates the removal work
-W = ∫ max(0, F − F₀)·|v| dt [N·m], F the normal force, |v| the face's sliding speed in the board
-plane, F₀ = `ink_force_floor`: an Archard-type wear law (material removed in proportion to normal
-load times sliding distance) with a load floor below which the felt does not bear on the whole
-face. A cell is clean once W reaches `ink_clean_work`; `wiped` = every cell clean (complete
-removal), `ink_removed` = mean of min(1, W / ink_clean_work) (what streaks leave).
+Success is the paper's criterion, "complete removal of the marking or visible streaking along the
+tool path" (`success` = `wiped`), as a marker-removal model. Every cell under the eraser face (cell
+centre within `ERASER_HALF` of the face centre along the stroke, the stroke line within
+`lateral_tol` of it) accumulates the removal work W = integral of max(0, F - F0) * |v| dt [N*m], F
+the normal force, |v| the face's sliding speed in the board plane, F0 = `ink_force_floor`: an
+Archard-type wear law (material removed in proportion to normal load times sliding distance) with
+a load floor below which the felt does not bear on the whole face. A cell is clean once W reaches
+`ink_clean_work`; `wiped` = every cell clean (complete removal), `ink_removed` = mean of
+min(1, W / ink_clean_work) (what streaks leave).
 
 Calibration, physical and fixed before any replay was looked at: dry-erase ink dries on the
 non-porous board face over a silicone release agent and lifts with light rubbing (the ink's
-formulation; no measured wiping pressure was found to cite). F₀ = 2 N (0.8 kPa over the 25 cm²
+formulation; no measured wiping pressure was found to cite). F0 = 2 N (0.8 kPa over the 25 cm²
 face) is taken as the load below which a hand-held felt block does not bear evenly and streaks;
 a cell is clean after one full face-width pass (2·ERASER_HALF = 50 mm) at a light hand's 5 N:
-ink_clean_work = (5 − 2) N × 0.05 m = 0.15 N·m. Both lie below every contact force of the
+ink_clean_work = (5 - 2) N × 0.05 m = 0.15 N·m. Both lie below every contact force of the
 replays in docs/results/cue-2026-12-16 (13.7-40 N), so neither decides between leader and
 follower targets: a wipe fails by leaving cells untouched (lifting off, stopping short, leaving
 the stroke line), which is what "streaking along the tool path" means.
+
+Success used to be a force threshold (> `force_threshold` = 30 N on >= 80 % of the cells). The
+cue report (docs/results/cue-2026-12-16) found that threshold between the forces of a follower-
+target replay (14-19 N) and of the demonstrations (22-40 N): it decided the follower-target
+variants' failure by where it was put, not by the wipe. It survives as report metrics only:
+`force_coverage` (the fraction of cells passed with more than `force_threshold`) beside
+`wipe_force` (the mean normal force while the face bears on the stroke, F > F0) and `max_force`.
 
 Scripted operator (`BoardWipeTeleop`, the task's `teleop_class`): descends above the
 stroke start until the eraser is seen to stop on the board, keeps pushing the leader 15-25 mm
 further down, wipes along the stroke until the eraser is seen past its end, lifts. Replaying its
 leader trajectory reproduces the wipe; replaying the follower's own trajectory presses with the
-arm's weight only (about 19 N with the sysID servo law, 14 N with the motor model; under the
-threshold) and fails by `success`, while it wipes by `wiped`
-(docs/results/cue-2026-12-16): by the paper's criterion the force cue is not needed here.
+arm's weight only (about 19 N with the sysID servo law, 14 N with the motor model, against the
+demonstrations' 37 / 22 N) and still wipes the stroke (docs/results/cue-2026-12-16): by the
+paper's criterion the force cue is not needed here.
 """
 
 from __future__ import annotations
@@ -80,9 +85,10 @@ class BoardWipeConfig(base.TaskConfig):
     stroke_half: float = 0.06  # marker stroke half length along the board x axis [m]
     n_cells: int = 24
     lateral_tol: float = 0.02  # m
+    # reference force of the `force_coverage` report metric (the earlier success rule; see the
+    # module docstring): not a success criterion
     force_threshold: float = 30.0  # N
-    coverage_required: float = 0.8
-    # marker removal, the `wiped` metric (calibration in the module docstring)
+    # marker removal, the success criterion `wiped` (calibration in the module docstring)
     ink_force_floor: float = 2.0  # F0 [N]: below it the felt streaks
     ink_clean_work: float = 0.15  # N*m of (F - F0) x sliding distance that clears a cell
 
@@ -150,7 +156,8 @@ class BoardWipeTeleop(teleop_lib.ScriptedTeleop):
         ts_w, react = self.watch_descent(ts, p["descend_speed"])
         # PRESS: keep pushing the leader down past the surface
         press_z = ts.anchor[2] - p["push_depth"]
-        tcp_p = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - p["descend_speed"] * dt))
+        press_speed = c.press_speed_gain * p["descend_speed"]
+        tcp_p = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - press_speed * dt))
         # WIPE: the leader runs ahead of the eraser along the stroke (at most `lead`)
         s_lead = jnp.minimum(jnp.dot(ts.tcp[:2] - center, u) + p["wipe_speed"] * dt, f_s + c.lead)
         s_goal = jnp.minimum(s_lead, jnp.dot(end_xy - center, u))
@@ -216,10 +223,11 @@ class BoardWipe(base.ContactTask):
                                                    base.yaw_quat(yaw))})
         info = {"model_fields": fields, self.mode_key: mode.astype(jnp.int32), "board_top": top,
                 "pose": jnp.append(xy, yaw).astype(jnp.float32),
-                "wiped": jnp.zeros((cfg.n_cells,), jnp.bool_),
+                "force_cells": jnp.zeros((cfg.n_cells,), jnp.bool_),
                 "ink_work": jnp.zeros((cfg.n_cells,), jnp.float32),
                 "face_prev": jnp.zeros((2,), jnp.float32),
-                "force": jnp.float32(0.0), "max_force": jnp.float32(0.0)}
+                "force": jnp.float32(0.0), "max_force": jnp.float32(0.0),
+                "bearing_force": jnp.float32(0.0), "bearing_steps": jnp.int32(0)}
         return data, info
 
     def env_state(self, data, info):
@@ -245,23 +253,27 @@ class BoardWipe(base.ContactTask):
         u = (s + cfg.stroke_half) / (2 * cfg.stroke_half)  # 0 ... 1 along the stroke
         cell = jnp.floor(u * cfg.n_cells).astype(jnp.int32)
         on_stroke = (u >= 0) & (u < 1) & (jnp.abs(lat) < cfg.lateral_tol)
-        wiping = on_stroke & (force > cfg.force_threshold)
-        hit = (jnp.arange(cfg.n_cells) == cell) & wiping
+        # report metric: cells passed with more than force_threshold
+        hit = (jnp.arange(cfg.n_cells) == cell) & on_stroke & (force > cfg.force_threshold)
         # marker removal: every cell under the face gets (F - F0) x the face's sliding distance
         face = jnp.stack([s, lat])
         slid = jnp.where(info["step"] > 0, jnp.linalg.norm(face - info["face_prev"]), 0.0)
         cell_s = (jnp.arange(cfg.n_cells) + 0.5) / cfg.n_cells * 2 * cfg.stroke_half - cfg.stroke_half
         under = (jnp.abs(cell_s - s) < ERASER_HALF) & (jnp.abs(lat) < cfg.lateral_tol)
         work = jnp.where(under, jnp.maximum(force - cfg.ink_force_floor, 0.0) * slid, 0.0)
+        bearing = on_stroke & (force > cfg.ink_force_floor)  # the face bears on the stroke
         return {**info, "force": force, "max_force": jnp.maximum(info["max_force"], force),
-                "wiped": info["wiped"] | hit, "ink_work": info["ink_work"] + work,
-                "face_prev": face.astype(jnp.float32)}
+                "force_cells": info["force_cells"] | hit, "ink_work": info["ink_work"] + work,
+                "face_prev": face.astype(jnp.float32),
+                "bearing_force": info["bearing_force"] + jnp.where(bearing, force, 0.0),
+                "bearing_steps": info["bearing_steps"] + bearing.astype(jnp.int32)}
 
     def task_metrics(self, data, info):
         cfg = self.config
-        coverage = jnp.mean(info["wiped"].astype(jnp.float32))
         clean = jnp.minimum(info["ink_work"] / cfg.ink_clean_work, 1.0)
-        return {"success": coverage >= cfg.coverage_required, "coverage": coverage,
-                "wiped": jnp.all(clean >= 1.0), "ink_removed": jnp.mean(clean),
+        wiped = jnp.all(clean >= 1.0)
+        return {"success": wiped, "wiped": wiped, "ink_removed": jnp.mean(clean),
+                "force_coverage": jnp.mean(info["force_cells"].astype(jnp.float32)),
+                "wipe_force": info["bearing_force"] / jnp.maximum(info["bearing_steps"], 1),
                 "force": info["force"], "max_force": info["max_force"],
-                "in_contact": info["force"] > cfg.force_threshold}
+                "in_contact": info["force"] > cfg.ink_force_floor}

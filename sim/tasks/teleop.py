@@ -56,6 +56,9 @@ class TeleopConfig:
     move_speed: tuple[float, float] = (0.10, 0.14)  # m/s, free-space transfer
     descend_speed: tuple[float, float] = (0.02, 0.035)  # m/s, approaching contact
     reaction_s: tuple[float, float] = (0.06, 0.2)  # s after the stall is visible
+    # once in contact the hand pushes on this much faster than it approached: the approach is slow
+    # because the operator watches for the contact, the push is one deliberate motion
+    press_speed_gain: float = 2.0
     stall_ratio: float = 0.35  # follower speed / leader speed below which it "stalls"
     arm_ratio: float = 0.85  # ... above which it is "moving with the leader"
     approach_clearance: float = 0.035  # m above the highest possible object top
