@@ -1,6 +1,9 @@
 """board_wipe: jitted reset/step, shapes, finite scripted episodes, randomised board pose and hidden
-height, scripted-demo success, and the implicit leader-follower cue (leader replay wipes, follower
-replay hovers)."""
+height, scripted-demo success (the stroke wiped), and the implicit leader-follower cue (leader replay
+wipes like the demo; follower replay presses with about half the force and, by the paper's
+criterion, still wipes: no force threshold decides between them). The episodes run under the
+settings the defaults move to (conftest.REALISTIC: motor-model servos, camera-like board pose, a
+varied operator)."""
 
 import numpy as np
 import pytest
@@ -41,8 +44,10 @@ def test_scripted_operator_wipes_with_force(demos):
     checks.check_demo_success(d)
     m, cfg = d["metrics"], d["task"].config
     ok = m["success"]
-    assert (m["coverage"][ok] >= cfg.coverage_required).all()
-    assert (m["max_force"][ok] > cfg.force_threshold).all()
+    np.testing.assert_array_equal(ok, m["wiped"])  # success is the paper's criterion
+    assert (m["ink_removed"][ok] == 1.0).all()
+    # it pressed while wiping, well above the removal floor F0
+    assert (m["wipe_force"][ok] > 5 * cfg.ink_force_floor).all()
     # the operator only ever commands; the force came from the leader going below the surface:
     # during the wipe the leader's TCP is well below where the follower's eraser stops
     tr = d["traj"]
@@ -60,13 +65,16 @@ def test_leader_replay_wipes_like_the_demo(demos):
     np.testing.assert_array_equal(modes, d["modes"])
     k_demo, k_rep = int(d["metrics"]["success"].sum()), int(metrics["success"].sum())
     assert abs(k_rep - k_demo) <= 1, (k_demo, k_rep)
-    np.testing.assert_allclose(metrics["coverage"], d["metrics"]["coverage"], atol=0.1)
+    np.testing.assert_allclose(metrics["ink_removed"], d["metrics"]["ink_removed"], atol=0.05)
+    np.testing.assert_allclose(metrics["wipe_force"], d["metrics"]["wipe_force"], rtol=0.1)
 
 
-def test_follower_replay_loses_the_normal_force(demos):
+def test_follower_replay_loses_the_force_but_still_wipes(demos):
     """Commanding the recorded follower joints puts the eraser *on* the board instead of below
-    it: only the arm's weight presses, the force stays under the threshold, the wipe fails
-    (the ACT-o failure mode: "hovering")."""
+    it: only the arm's weight presses (the force the leader-follower lag carried is lost, the
+    ACT-o failure mode). By the paper's criterion that still wipes the stroke: the removal floor
+    F0 lies far below both forces, so success does not separate follower from leader targets by
+    a force threshold (issue 14)."""
     d = demos(NAME)
     cfg = d["task"].config
     traj, metrics, _ = d["rollout"].run(d["keys"], leader=d["traj"]["follower_qpos"])
@@ -74,6 +82,6 @@ def test_follower_replay_loses_the_normal_force(demos):
     f_demo = d["traj"]["force"][wiping].mean()
     f_rep = traj["force"][wiping].mean()
     assert f_rep < 0.6 * f_demo, (f_demo, f_rep)
-    assert f_rep < cfg.force_threshold
-    assert metrics["coverage"].mean() < 0.5 * d["metrics"]["coverage"].mean()
-    assert metrics["success"].mean() <= 0.1, metrics["success"]
+    assert metrics["wipe_force"].mean() > 3 * cfg.ink_force_floor
+    assert metrics["success"].mean() >= 0.75, (metrics["success"], metrics["ink_removed"])
+

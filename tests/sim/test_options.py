@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REALISTIC
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
 from sim import cue, seeds
@@ -127,8 +128,9 @@ def test_operator_variation_is_off_by_default_and_draws_per_episode():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(TASKS))
+@pytest.mark.parametrize("name", sorted(set(TASKS) - set(REALISTIC)))
 def test_varied_operator_still_succeeds(name):
+    """(The REALISTIC tasks' `demos` already have the varied operator: their tests check it.)"""
     n = 10
     task = make(name)
     program = cue.CueProgram(task, teleop=task.make_teleop(**HUMAN_VARIATION))
