@@ -32,12 +32,26 @@ the first attempt), "success" = "success_2attempt" (inserted within <= 2 attempt
 shows both per-attempt rates), "attempts", "inserted".
 
 Scripted operator (`PlugInsertTeleop`): pushes the leaning top from its high side until it looks
-upright (with probability 0.2 it misjudges a 7-10 deg lean as upright), lifts, comes down on the
-top, centred over the socket, and keeps pushing the leader 35-45 mm below it until the plug is
-seen to drop in. Pressing a misjudged plug over the socket centre usually rights it before the
-pins engage; a plug that still leans past `upright_tol` when they engage jams, and the operator
-then lifts, corrects the lean and presses again (a second attempt). Replaying the follower's own
-trajectory never reaches the detent force: the plug stays out.
+upright (with probability 0.2 it misjudges a 7-10 deg lean as upright), backs off, lifts, comes
+down on the top, centred over the socket, and keeps pushing the leader down until the plug is seen
+to drop in; the leader's own table is the only limit (`press_floor`), so how far below the plug
+top the hand goes is whatever the servos need for the detent (about 30 mm with the sysID law).
+Pressing a misjudged plug over the socket centre usually rights it before the pins engage; a plug
+that still leans past `upright_tol` when they engage jams, and the operator then lifts, corrects
+the lean and presses again (a second attempt). Replaying the follower's own trajectory never
+reaches the detent force: the plug stays out. The operator steers the follower as a person does
+at a passive leader (`PlugInsertTeleop`): the hand aims where the follower should go plus the
+leader-follower offset it has seen (the arm's sag), moves there, then corrects what is left
+slowly, and accepts a waypoint once the follower is close enough and no longer moving.
+
+Not yet reached under the realistic settings (issue 14; sim.cue's CueProgram, HUMAN_VARIATION,
+CAMERA_POSE_NOISE, lean_observation="initial", 16 episodes of seed 0): with `sysid_p` 13/16
+demos insert (lean_forward 8/8, lean_back 5/8: three lean_back plugs end pushed over or jammed,
+23-36 deg, and the retry, from the initial lean's side, cannot correct a plug seen only at reset;
+a 15 s episode does not change that); with `xm_motor` 0/16 within 9 s (the episodes end before
+the press, in DESCEND or OVER), 11/16 with 15 s and a 25 N detent (lean_back again 3/8). A
+previous measurement on traces put the xm_motor follower's largest press with its leader on the
+table at about 37 N, short of the 40 N detent plus the slide's 3 N: to be checked.
 """
 
 from __future__ import annotations
@@ -93,31 +107,58 @@ TO_SIDE, SIDE_DOWN, PUSH, LIFT, OVER, DESCEND, PRESS, RETREAT, RETRY = range(9)
 @dataclasses.dataclass(frozen=True)
 class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     push_speed: tuple[float, float] = (0.025, 0.04)  # m/s, slowing down as the plug nears upright
+    # near upright the hand creeps at this fraction of the push speed (2.5-4 mm/s: the pads move
+    # under 1 mm, 1.5 deg of lean, in the operator's 0.2 s reaction time)
+    push_slow: float = 0.1
     approach_clearance: float = 0.015  # m above the plug's top before coming down on it
     push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
-    side_clearance: float = 0.005  # m between the pads and the leaning plug before the push
+    # m between the pads and the leaning plug where they come down beside it: about twice the
+    # waypoint tolerance near_tol, so that a follower anywhere within it still comes down clear of
+    # the plug; the push closes the gap
+    side_clearance: float = 0.015
     # The operator judges "upright" by eye: usually within ~1 deg, but with probability `p_misjudge`
     # stops at a visible 7-10 deg lean (pressing over the socket centre then mostly rights it; if it
     # jams instead, the operator lifts and corrects: a second attempt).
     p_misjudge: float = 0.2
     residual_good: tuple[float, float] = (0.005, 0.02)  # rad
     residual_bad: tuple[float, float] = (0.12, 0.17)  # rad
-    press_depth: tuple[float, float] = (0.035, 0.045)  # leader below the plug's top [m]
-    press_speed_gain: float = 2.0  # the press goes down this much faster than the approach
-    press_patience_s: float = 0.3  # pressing this long at full depth without insertion = jammed
+    # The press: the hand keeps pushing the leader down (press_speed_gain x the approach speed)
+    # until the plug is seen to drop in. Nothing but the leader's own table stops it: its
+    # fingertips cannot go below `press_floor` (the table plane z = 0; the leader stands on the
+    # same layout as the follower). How far that is below the follower is whatever the servos need
+    # for the detent; the operator does not know the force.
+    press_floor: float = 0.0  # m
+    press_patience_s: float = 0.3  # the hand on its table this long without insertion = jammed
     seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
-    ease_back_speed: float = 0.01  # m/s, the hand backs off once the plug looks upright
-    ease_back_ticks: int = 10
     retreat: float = 0.05  # m
-    steer_gain: float = 0.15  # per tick, leader correction toward putting the follower on target
-    settle_tol: float = 0.003  # m, the follower is "there" within this
+    # Steering. A person moving the follower through a passive leader puts the hand where the
+    # follower should go plus the leader-follower offset they have seen (the arm's sag), lets the
+    # arm arrive, then corrects what is left, and accepts a waypoint once the follower is close
+    # enough and no longer moving. None of this depends on the servo law:
+    # - close enough: a third of the pads' 24 mm width (over the top they then still cover two
+    #   thirds of it, at the push height they still meet the plug's 40 mm side);
+    near_tol: float = 0.008  # m
+    # - no longer moving: it would not leave that tolerance within a second (near_tol per second);
+    still_speed: float = 0.008  # m/s
+    # - the fine correction moves the aim by the seen error at this rate: a person corrects what
+    #   is left over about a second, slower than the arm's lag (0.15-0.3 s) plus their view delay
+    #   (0.15-0.25 s), so the correction never chases either (an integrator of gain K behind a
+    #   delay T stays well damped while K T < 0.5);
+    correction_rate: float = 1.0  # 1/s
+    # - ... and only once the hand has arrived and the follower moves slower than a fifth of the
+    #   transfer speed (faster, it is still catching up with the hand: correcting then would
+    #   integrate its lag and overshoot).
+    correct_speed: float = 0.025  # m/s
 
 
 class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
-    """Push the leaning plug's side until it looks upright, lift, come down on its top, keep
-    pushing the leader `press_depth` below the contact until the plug is seen to drop in; if it
-    does not go in (it jammed), lift and correct the lean again. Sees the socket pose and the lean
-    (env_state) and the follower's pose, never the force or the depth."""
+    """Push the leaning plug's side until it looks upright, back off, lift, come down on its top,
+    keep pushing the leader down until the plug is seen to drop in; if it does not go in (it
+    jammed), lift and correct the lean again. Sees the socket pose and the lean (env_state; a still
+    socket's pose as the mean of the frames seen so far) and the follower's pose, never the force
+    or the depth. Steering (the config's comments): the hand aims at a waypoint plus the
+    leader-follower offset (`params["offset"]`, first the sag seen at the start), and the offset
+    takes up what the follower is seen to miss once the hand has arrived."""
 
     config_class = PlugInsertTeleopConfig
 
@@ -130,107 +171,125 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         return {**super().draw_params(r[0]), "residual_first": first,
                 "residual_retry": teleop_lib.draw(r[4], c.residual_good),
                 "push_speed": teleop_lib.draw(r[5], c.push_speed),
-                "press_depth": teleop_lib.draw(jax.random.fold_in(r[5], 1), c.press_depth),
-                "attempt": jnp.int32(0), "side": jnp.float32(1.0)}
+                "attempt": jnp.int32(0), "side": jnp.float32(1.0),
+                # operator memory: the socket pose seen so far, the leader-follower offset last seen
+                # with the arm at rest, the last tick the hand moved
+                "scene": jnp.zeros((3,), jnp.float32), "offset": jnp.zeros((3,), jnp.float32),
+                "hand_moved": jnp.int32(0)}
 
-    def steer(self, ts, f, target, speed, mask=(1.0, 1.0, 1.0)):
-        """Leader TCP moved so that the *follower* approaches `target` (the operator corrects by
-        eye for the follower's sag and lag), at most `speed` [m/s], on the axes in `mask`."""
-        m = jnp.asarray(mask, jnp.float32)
-        gain = self.config.steer_gain
-        if "view_delay" in ts.params:
-            # one who sees d ticks late corrects slower: 1/(e (d + 1)) per tick is the largest gain
-            # of an integrator behind a d-tick delay that does not overshoot (never below
-            # steer_gain without a delay: 1/e > 0.15)
-            gain = jnp.minimum(gain, 1.0 / (jnp.e * (1.0 + ts.params["view_delay"])))
-        goal = ts.tcp + m * gain * (target - f)
-        return teleop_lib.move_toward(ts.tcp, goal, speed * self.dt)
+    def init(self, rng, obs, start_cmd):
+        ts = super().init(rng, obs, start_cmd)
+        # the episode starts at rest (static equilibrium): the sag is seen before anything moves
+        return ts.replace(params={**ts.params, "offset": ts.tcp - ts.follower_hist[-1]})
 
     def plan(self, obs, ts):
         c, p = self.config, ts.params
         dt = self.dt
-        x, y, yaw, tilt = (obs["env_state"][i] for i in range(4))
-        center = jnp.stack([x, y])
-        u = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])  # the socket's x axis: the lean direction
+        # a still socket looks still: the operator's estimate is the mean of every frame seen
+        scene = p["scene"] + (obs["env_state"][:3] - p["scene"]) / (ts.tick + 1).astype(jnp.float32)
+        center = scene[:2]
+        u = jnp.stack([jnp.cos(scene[2]), jnp.sin(scene[2])])  # socket x axis: the lean direction
+        tilt = obs["env_state"][3]
         face = jnp.float32(self.task.mj_model.body("socket").pos[2])
-        above = face + PLUG_HEIGHT + c.approach_clearance
+        top = face + PLUG_HEIGHT  # where the upright plug's top is seen
+        above = top + c.approach_clearance
         sgn = jnp.where(tilt >= 0, 1.0, -1.0)  # the side the top leans to, now
         side = p["side"]  # the side the current push started from (fixed during the push)
         f = ts.follower_hist[-1]
+        v = self.follower_velocity(ts)
         f_local = jnp.dot(f[:2] - center, u)
         f_lateral = jnp.linalg.norm(f[:2] - center - u * f_local)
-        ph, age = ts.phase, ts.tick - ts.phase_tick
+        ph = ts.phase
         residual = jnp.where(p["attempt"] == 0, p["residual_first"], p["residual_retry"])
-        there = lambda target: jnp.linalg.norm(f - target) < c.settle_tol  # noqa: E731
+        still = jnp.linalg.norm(v) < c.still_speed
+        near = lambda g, axes: jnp.linalg.norm(axes * (f - g)) < c.near_tol  # noqa: E731
+        xy, z, xyz = (jnp.array([1.0, 1.0, 0.0]), jnp.array([0.0, 0.0, 1.0]), jnp.ones(3))
+        high = f[2] >= above - c.near_tol
 
-        # TO_SIDE / SIDE_DOWN: beside the leaning top, then down to the pushing height
+        # waypoints. TO_SIDE: above, beside the leaning top's high side (well clear of it);
+        # SIDE_DOWN: down to the pushing height there
         lean_x = PLUG_HEIGHT * jnp.sin(jnp.abs(tilt)) + PLUG_HALF[0] * jnp.cos(tilt)
         side_xy = center + u * sgn * (lean_x + PAD_HALF + c.side_clearance)
         goal_side = jnp.concatenate([side_xy, above[None]])
-        tcp_side = self.steer(ts, f, goal_side, p["move_speed"])
         goal_down = jnp.concatenate([side_xy, (face + c.push_height)[None]])
-        tcp_down = self.steer(ts, f, goal_down, p["move_speed"])
-        # PUSH: toward upright, slowing down as the lean shrinks, until it looks upright or the
-        # follower's pads are where an upright plug's side is
-        upright = PLUG_HALF[0] + PAD_HALF - 0.0005
-        speed = p["push_speed"] * jnp.clip(jnp.abs(tilt) / 0.15, 0.3, 1.0)
-        looks_upright = (side * tilt <= residual) | (side * f_local <= upright)
-        # once decided, the hand eases back while the reaction time runs (the follower, lagging
-        # under the push, would otherwise catch up and push past upright)
-        holding = ts.notice_tick >= 0
-        back = jnp.where(ts.tick - ts.notice_tick <= c.ease_back_ticks, c.ease_back_speed, 0.0)
-        step_xy = jnp.where(holding, side * back * dt, -side * speed * dt) * u
-        tcp_push = ts.tcp.at[:2].add(step_xy)
-        # LIFT / OVER: up, then above the plug's top
-        # LIFT: up and away from the plug's side (not dragging it further over)
-        goal_lift = jnp.concatenate([center + u * side * (upright + c.side_clearance + 0.005),
-                                     above[None]])
-        tcp_lift = self.steer(ts, f, goal_lift, p["move_speed"])
-        tcp_retry = self.steer(ts, f, f.at[2].set(above), p["move_speed"], (0.0, 0.0, 1.0))
+        # LIFT: first off the plug's side (side_clearance clear of an upright plug), then up clear
+        # of its top: rising swings the follower sideways (its sag turns with the pose), so it
+        # rises only once it is seen clear
+        upright = PLUG_HALF[0] + PAD_HALF - 0.0005  # pad centre beside an upright plug's side
+        clear = side * f_local >= upright + c.side_clearance - c.near_tol
+        goal_lift = jnp.concatenate([center + u * side * (upright + c.side_clearance), above[None]])
+        # OVER / DESCEND: above the top's centre, then down onto it
         goal_over = jnp.concatenate([center, above[None]])
-        tcp_over = self.steer(ts, f, goal_over, p["move_speed"])
-        # DESCEND: onto the top, still centring by eye, until the fingertips are seen to stop
-        tcp_desc = self.steer(ts, f, goal_over, p["move_speed"], (1.0, 1.0, 0.0))
-        tcp_desc = tcp_desc.at[2].add(-p["descend_speed"] * dt)
-        ts_w, react = self.watch_descent(ts, p["descend_speed"])
-        # PRESS: keep pushing the leader below the top
-        top = face + PLUG_HEIGHT  # where the upright plug's top is seen
-        press_z = jnp.minimum(ts.anchor[2], top) - p["press_depth"]
+        goal_up = f.at[2].set(above)  # RETRY: straight up clear of the top
+        goal_away = f.at[2].set(above + c.retreat)  # RETREAT: straight up and stay
+        goal, axes = self._select(ph, [
+            (TO_SIDE, goal_side, xyz), (SIDE_DOWN, goal_down, xyz), (PUSH, goal_down, z),
+            (LIFT, goal_lift, xy + clear * z), (OVER, goal_over, xyz),
+            (DESCEND, goal_over, xy), (RETRY, goal_up, z), (RETREAT, goal_away, z)])
+        # the correction of the seen error (PRESS: none; the pads are on the plug)
+        err = axes * (goal - f)
+        arrived = jnp.linalg.norm(axes * (goal + p["offset"] - ts.tcp)) < 1e-3
+        fine = arrived & (jnp.linalg.norm(axes * v) < c.correct_speed)
+        offset = p["offset"] + jnp.where(fine, c.correction_rate * dt * err, 0.0)
+        tcp_steer = teleop_lib.move_toward(ts.tcp, jnp.where(axes > 0, goal + offset, ts.tcp),
+                                           p["move_speed"] * dt)
+
+        # PUSH: toward upright, slowing down as the lean shrinks, until it looks upright: by the
+        # lean seen, or by the pads being where they touch the top corner of a plug leaning
+        # `residual` (the pads reach above the plug's 40 mm, so they push its top corner)
+        # the pads are seen `view_delay` late: a person judges where they are now by carrying the
+        # motion seen on over that delay (their own lag, not the arm's)
+        ahead = v[:2] * (p.get("view_delay", 0) * dt)
+        pads_now = f_local + jnp.dot(ahead, u)
+        lean_pads = (side * pads_now - upright) / PLUG_HEIGHT  # rad, small angles
+        speed = p["push_speed"] * jnp.clip(jnp.minimum(side * tilt, lean_pads) / 0.15, c.push_slow, 1.0)
+        looks_upright = (side * tilt <= residual) | (lean_pads <= residual)
+        # once decided, the hand stops where it holds the pads where they looked upright (anchor,
+        # plus the offset) while the reaction time runs: the follower, lagging under the push,
+        # would otherwise catch up with the hand and push past upright
+        holding = ts.notice_tick >= 0
+        hand_s = jnp.dot(ts.tcp[:2] - center, u)
+        hold_s = jnp.dot(ts.anchor[:2] + offset[:2] - center, u)
+        back = p["move_speed"] * dt
+        step_s = jnp.where(holding, jnp.clip(hold_s - hand_s, -back, back), -side * speed * dt)
+        tcp_push = jnp.concatenate([ts.tcp[:2] + step_s * u, tcp_steer[2:]])
+        # DESCEND: straight down onto the top (xy still corrected) until the pads are seen to stay
+        # put while the hand goes on down (they had been seen moving down first: not a stuck start)
+        tcp_desc = tcp_steer.at[2].set(ts.tcp[2] - p["descend_speed"] * dt)
+        armed = ts.armed | (-v[2] > c.still_speed)
+        stopped = armed & still & (ts.tcp[2] - offset[2] < f[2] - c.near_tol)
+        # PRESS: keep pushing the leader down until the plug goes in (or the hand is on its table)
         press_speed = c.press_speed_gain * p["descend_speed"]
-        tcp_press = ts.tcp.at[2].set(jnp.maximum(press_z, ts.tcp[2] - press_speed * dt))
+        tcp_press = ts.tcp.at[2].set(jnp.maximum(c.press_floor, ts.tcp[2] - press_speed * dt))
         went_in = (f[2] < top - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
             jnp.abs(f_local) < PLUG_HALF[0])
-        # RETREAT: straight up and stay
-        tcp_up = self.steer(ts, f, f.at[2].set(above + c.retreat), p["move_speed"], (0.0, 0.0, 1.0))
+        tcp = jnp.select([ph == PUSH, ph == DESCEND, ph == PRESS], [tcp_push, tcp_desc, tcp_press],
+                         tcp_steer)
 
-        tcp = jnp.select(
-            [ph == TO_SIDE, ph == SIDE_DOWN, ph == PUSH, ph == LIFT, ph == OVER, ph == DESCEND,
-             ph == PRESS, ph == RETRY],
-            [tcp_side, tcp_down, tcp_push, tcp_lift, tcp_over, tcp_desc, tcp_press, tcp_retry],
-            tcp_up)
-        # the push's "looks upright", the descent's stall and the press's "went in" each start the
+        # the push's "looks upright", the descent's stop and the press's "went in" each start the
         # operator's reaction timer
-        notice_push = jnp.where((ph == PUSH) & (ts.notice_tick < 0) & looks_upright, ts.tick,
-                                ts.notice_tick)
-        notice_press = jnp.where((ph == PRESS) & (ts.notice_tick < 0) & went_in, ts.tick,
-                                 ts.notice_tick)
-        notice = jnp.select([ph == DESCEND, ph == PUSH, ph == PRESS],
-                            [ts_w.notice_tick, notice_push, notice_press], ts.notice_tick)
-        armed = jnp.where(ph == DESCEND, ts_w.armed, ts.armed)
+        first = ts.notice_tick < 0
+        seen = jnp.select([ph == PUSH, ph == DESCEND, ph == PRESS],
+                          [looks_upright, stopped, went_in], False)
+        notice = jnp.where(first & seen, ts.tick, ts.notice_tick)
         reacted = (notice >= 0) & (ts.tick - notice >= p["reaction_ticks"])
-        ts = ts.replace(tcp=tcp, armed=armed, notice_tick=notice,
-                        anchor=jnp.where((ph == DESCEND) & react, f, ts.anchor))
-        full_depth = age * dt > p["press_depth"] / press_speed + c.press_patience_s
-        high = f[2] >= above - c.settle_tol
+        hand_moved = jnp.where(jnp.linalg.norm(tcp - ts.tcp) > 1e-5, ts.tick, p["hand_moved"])
+        ts = ts.replace(tcp=tcp, armed=jnp.where(ph == DESCEND, armed, ts.armed),
+                        notice_tick=notice,
+                        anchor=jnp.where(first & seen, f.at[:2].add(jnp.where(ph == PUSH, ahead, 0.0)),
+                                         ts.anchor))
+        on_table = (tcp[2] <= c.press_floor + 1e-6) & (
+            (ts.tick - p["hand_moved"]) * dt >= c.press_patience_s)
+        there = lambda g: near(g, xyz) & still  # noqa: E731
         transitions = [
-            ((ph == TO_SIDE) & there(goal_side), SIDE_DOWN),
+            ((ph == TO_SIDE) & near(goal_side, xy) & high & still, SIDE_DOWN),
             ((ph == SIDE_DOWN) & there(goal_down), PUSH),
             ((ph == PUSH) & reacted, LIFT),
-            ((ph == LIFT) & high, OVER),
-            ((ph == OVER) & there(goal_over), DESCEND),
-            ((ph == DESCEND) & react, PRESS),
+            ((ph == LIFT) & clear & high, OVER),
+            ((ph == OVER) & near(goal_over, xy) & high & still, DESCEND),
+            ((ph == DESCEND) & reacted, PRESS),
             ((ph == PRESS) & reacted, RETREAT),
-            ((ph == PRESS) & (notice < 0) & full_depth, RETRY),
+            ((ph == PRESS) & (notice < 0) & on_table, RETRY),
             ((ph == RETRY) & high, TO_SIDE),
         ]
         for cond, target in transitions:
@@ -240,7 +299,15 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         retry = changed & (ph == RETRY)
         start_push = changed & (ph == TO_SIDE)
         return ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32),
-                                  "side": jnp.where(start_push, sgn, side)})
+                                  "side": jnp.where(start_push, sgn, side), "scene": scene,
+                                  "offset": offset, "hand_moved": hand_moved})
+
+    @staticmethod
+    def _select(phase, table):
+        """(goal, axes) of the current phase from [(phase, goal, axes), ...]; none elsewhere."""
+        goal = jnp.select([phase == ph for ph, _, _ in table], [g for _, g, _ in table], jnp.zeros(3))
+        axes = jnp.select([phase == ph for ph, _, _ in table], [a for _, _, a in table], jnp.zeros(3))
+        return goal, axes
 
 
 # ---------------------------------------------------------------------------------------- the task
