@@ -20,9 +20,9 @@ Randomised per episode: the socket's planar pose (x, y, yaw) and the initial lea
 is the live hinge angle by default (`lean_observation="live"`, today's behaviour: exact, every
 step); `lean_observation="initial"` gives the lean at reset instead, the one estimate a camera
 makes of a still plug before the gripper reaches it (once the fingers are on it they hide it from
-the top camera). The scripted operator reads the same env_state, so with "initial" it judges
-"upright" from where the follower's pads are (its second rule) and its retry side from the
-initial lean.
+the top camera). The scripted operator does not read env_state's lean: it watches the plug itself
+(obs["plug_lean"], the live lean, which no model obs_key reads and nothing records), `view_delay`
+late and with an eye's error (`lean_view_noise`), as a person at the leader sees it.
 
 Success: inserted (depth >= `insert_depth` with |lean| < `upright_tol`). The paper counts a
 rollout as one or two press attempts, so the task counts attempts: an attempt starts when the
@@ -38,20 +38,32 @@ to drop in; the leader's own table is the only limit (`press_floor`), so how far
 top the hand goes is whatever the servos need for the detent (about 30 mm with the sysID law).
 Pressing a misjudged plug over the socket centre usually rights it before the pins engage; a plug
 that still leans past `upright_tol` when they engage jams, and the operator then lifts, corrects
-the lean and presses again (a second attempt). Replaying the follower's own trajectory never
-reaches the detent force: the plug stays out. The operator steers the follower as a person does
-at a passive leader (`PlugInsertTeleop`): the hand aims where the follower should go plus the
-leader-follower offset it has seen (the arm's sag), moves there, then corrects what is left
-slowly, and accepts a waypoint once the follower is close enough and no longer moving.
+the lean and presses again (a second attempt); so does an operator who sees the plug leaning more
+than it would ever accept as upright (`residual_bad`'s top) while pressing. Down the press the hand
+keeps the pads over the socket centre (the same slow correction): pressed, the follower slides
+forward on the plug's top. Replaying the follower's own trajectory never reaches the detent force:
+the plug stays out. The operator steers the follower as a person does at a passive leader
+(`PlugInsertTeleop`): the hand aims where the follower should go plus the leader-follower offset
+it has seen (the arm's sag), moves there, then corrects what is left slowly, and accepts a
+waypoint once the follower is close enough and no longer moving.
+
+The follower's press. Static balance at the plug's top (x = 0.33-0.39 m, z 3 mm below the top,
+servo torque = kp x error capped at the stall torque, MJCF gravity, the TCP Jacobian):
+with the leader on its table (80 mm below the top) `sysid_p` can give 130-160 N and `xm_motor`
+(ALOHA's P 800: stall 10.6 N*m per XM540, 21.2 on the paired shoulder and elbow) 82-93 N if the
+contact held the pads in x and pitch; it holds them only by friction (the plug's hinge and slide
+take no x force or pitch moment), and with x and pitch free the xm_motor balance is 36-39 N with
+the leader 20 mm above its table and the follower slid ~40 mm forward, off the top. None of the
+joints reaches its stall torque: the limit is the servos' stiffness against how far down the
+leader can go, not the motors.
 
 Not yet reached under the realistic settings (issue 14; sim.cue's CueProgram, HUMAN_VARIATION,
 CAMERA_POSE_NOISE, lean_observation="initial", 16 episodes of seed 0): with `sysid_p` 13/16
-demos insert (lean_forward 8/8, lean_back 5/8: three lean_back plugs end pushed over or jammed,
-23-36 deg, and the retry, from the initial lean's side, cannot correct a plug seen only at reset;
-a 15 s episode does not change that); with `xm_motor` 0/16 within 9 s (the episodes end before
-the press, in DESCEND or OVER), 11/16 with 15 s and a 25 N detent (lean_back again 3/8). A
-previous measurement on traces put the xm_motor follower's largest press with its leader on the
-table at about 37 N, short of the 40 N detent plus the slide's 3 N: to be checked.
+demos insert within 9 s, 14/16 within 15 s (lean_forward 8/8, lean_back 6/8: in three lean_back
+episodes the plug is seen leaning > 10 deg as the press starts, so the operator retries; two of
+those run out of time or attempts); with `xm_motor` 0/16 within 15 s: every press stalls at the
+detent's peak (max depth <= 3 mm, 40 N), and the plugs tip over under the press (end leans up to
+34 deg). The leader replay equals the demo (13/16 sysid_p within 9 s before this operator view).
 """
 
 from __future__ import annotations
@@ -78,7 +90,12 @@ class PlugInsertConfig(base.TaskConfig):
     half_range: tuple[float, float] = (0.03, 0.05)
     yaw_range: float = 0.3  # rad
     tilt_range: tuple[float, float] = (0.17, 0.44)  # |initial lean| [rad] (10 ... 25 deg)
-    detent_force: float = 40.0  # N, peak of the detent bump
+    # N, peak of the detent bump: the withdrawal-force limits of the standards, no insertion-force
+    # figure found. IEC 60884-1 clause 22, Table 16: at most 40 N to withdraw the test plug from a
+    # <= 10 A two-pole socket-outlet (50 N three-pole); UL 498 section 119 (NEMA 1-15/5-15
+    # receptacles): more than 13 N and at most 67 N. 40 N = IEC's upper limit, UL's mid-range: a
+    # new, stiff strip (kept from before the sources were found; not tuned to any servo law)
+    detent_force: float = 40.0
     detent_rise: float = 0.003  # m of travel to the peak
     detent_fall: float = 0.003  # m of travel from the peak to free sliding
     jam_gain: float = 4.0  # extra bump multiple when the lean exceeds upright_tol
@@ -131,6 +148,12 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     press_patience_s: float = 0.3  # the hand on its table this long without insertion = jammed
     seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
     retreat: float = 0.05  # m
+    # The operator watches the plug itself (not env_state: the policy's camera-like view): the live
+    # lean, `view_delay` late, with an eye's error per frame of this std [rad]. People set a line to
+    # vertical within about +-2.5 deg (the normal range of the subjective visual vertical,
+    # M. Dieterich, T. Brandt, "Ocular torsion and tilt of subjective visual vertical are sensitive
+    # brainstem signs", Ann. Neurol. 33(3), 1993): ~2 std, so 1.2 deg per look.
+    lean_view_noise: float = 0.02  # rad
     # Steering. A person moving the follower through a passive leader puts the hand where the
     # follower should go plus the leader-follower offset they have seen (the arm's sag), lets the
     # arm arrive, then corrects what is left, and accepts a waypoint once the follower is close
@@ -163,7 +186,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
     config_class = PlugInsertTeleopConfig
 
     def draw_params(self, rng):
-        r = jax.random.split(rng, 6)
+        r = jax.random.split(rng, 7)
         c = self.config
         miss = jax.random.uniform(r[1]) < c.p_misjudge
         first = jnp.where(miss, teleop_lib.draw(r[2], c.residual_bad),
@@ -175,12 +198,26 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                 # operator memory: the socket pose seen so far, the leader-follower offset last seen
                 # with the arm at rest, the last tick the hand moved
                 "scene": jnp.zeros((3,), jnp.float32), "offset": jnp.zeros((3,), jnp.float32),
-                "hand_moved": jnp.int32(0)}
+                "hand_moved": jnp.int32(0),
+                # the plug's lean as seen (newest last, for the view delay) and the eye's noise seed
+                "lean_hist": jnp.zeros((self.max_delay + 1,), jnp.float32),
+                "eye_seed": jax.random.randint(r[6], (), 0, 2**31 - 1)}
 
     def init(self, rng, obs, start_cmd):
         ts = super().init(rng, obs, start_cmd)
         # the episode starts at rest (static equilibrium): the sag is seen before anything moves
-        return ts.replace(params={**ts.params, "offset": ts.tcp - ts.follower_hist[-1]})
+        lean = jnp.broadcast_to(obs["plug_lean"], ts.params["lean_hist"].shape).astype(jnp.float32)
+        return ts.replace(params={**ts.params, "offset": ts.tcp - ts.follower_hist[-1],
+                                  "lean_hist": lean})
+
+    def seen_lean(self, obs, ts):
+        """(lean history, the lean the operator sees now): the plug's live lean `view_delay` late,
+        with the eye's per-look error."""
+        p = ts.params
+        hist = jnp.concatenate([p["lean_hist"][1:], obs["plug_lean"][None].astype(jnp.float32)])
+        late = hist[self.max_delay - p["view_delay"]] if self.max_delay > 0 else hist[-1]
+        eye = jax.random.fold_in(jax.random.PRNGKey(p["eye_seed"]), ts.tick)
+        return hist, late + self.config.lean_view_noise * jax.random.normal(eye, ())
 
     def plan(self, obs, ts):
         c, p = self.config, ts.params
@@ -189,7 +226,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         scene = p["scene"] + (obs["env_state"][:3] - p["scene"]) / (ts.tick + 1).astype(jnp.float32)
         center = scene[:2]
         u = jnp.stack([jnp.cos(scene[2]), jnp.sin(scene[2])])  # socket x axis: the lean direction
-        tilt = obs["env_state"][3]
+        lean_hist, tilt = self.seen_lean(obs, ts)  # the operator watches the plug (not env_state)
         face = jnp.float32(self.task.mj_model.body("socket").pos[2])
         top = face + PLUG_HEIGHT  # where the upright plug's top is seen
         above = top + c.approach_clearance
@@ -225,8 +262,10 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         goal, axes = self._select(ph, [
             (TO_SIDE, goal_side, xyz), (SIDE_DOWN, goal_down, xyz), (PUSH, goal_down, z),
             (LIFT, goal_lift, xy + clear * z), (OVER, goal_over, xyz),
-            (DESCEND, goal_over, xy), (RETRY, goal_up, z), (RETREAT, goal_away, z)])
-        # the correction of the seen error (PRESS: none; the pads are on the plug)
+            (DESCEND, goal_over, xy), (PRESS, goal_over, xy), (RETRY, goal_up, z),
+            (RETREAT, goal_away, z)])
+        # the correction of the seen error (PRESS: the pads kept over the socket centre: pressing
+        # down, the follower slides forward on the plug's top and would tip it over)
         err = axes * (goal - f)
         arrived = jnp.linalg.norm(axes * (goal + p["offset"] - ts.tcp)) < 1e-3
         fine = arrived & (jnp.linalg.norm(axes * v) < c.correct_speed)
@@ -234,16 +273,12 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         tcp_steer = teleop_lib.move_toward(ts.tcp, jnp.where(axes > 0, goal + offset, ts.tcp),
                                            p["move_speed"] * dt)
 
-        # PUSH: toward upright, slowing down as the lean shrinks, until it looks upright: by the
-        # lean seen, or by the pads being where they touch the top corner of a plug leaning
-        # `residual` (the pads reach above the plug's 40 mm, so they push its top corner)
-        # the pads are seen `view_delay` late: a person judges where they are now by carrying the
-        # motion seen on over that delay (their own lag, not the arm's)
+        # PUSH: toward upright, slowing down as the lean shrinks, until the plug looks upright (its
+        # lean as seen). The pads are seen `view_delay` late: a person judges where they are now by
+        # carrying the motion seen on over that delay (their own lag, not the arm's)
         ahead = v[:2] * (p.get("view_delay", 0) * dt)
-        pads_now = f_local + jnp.dot(ahead, u)
-        lean_pads = (side * pads_now - upright) / PLUG_HEIGHT  # rad, small angles
-        speed = p["push_speed"] * jnp.clip(jnp.minimum(side * tilt, lean_pads) / 0.15, c.push_slow, 1.0)
-        looks_upright = (side * tilt <= residual) | (lean_pads <= residual)
+        speed = p["push_speed"] * jnp.clip(side * tilt / 0.15, c.push_slow, 1.0)
+        looks_upright = side * tilt <= residual
         # once decided, the hand stops where it holds the pads where they looked upright (anchor,
         # plus the offset) while the reaction time runs: the follower, lagging under the push,
         # would otherwise catch up with the hand and push past upright
@@ -260,7 +295,9 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         stopped = armed & still & (ts.tcp[2] - offset[2] < f[2] - c.near_tol)
         # PRESS: keep pushing the leader down until the plug goes in (or the hand is on its table)
         press_speed = c.press_speed_gain * p["descend_speed"]
-        tcp_press = ts.tcp.at[2].set(jnp.maximum(c.press_floor, ts.tcp[2] - press_speed * dt))
+        tcp_press = tcp_steer.at[2].set(jnp.maximum(c.press_floor, ts.tcp[2] - press_speed * dt))
+        # ... unless the plug is seen tipping over under the pads: lift and correct it (a retry)
+        tipping = jnp.abs(tilt) > c.residual_bad[1]
         went_in = (f[2] < top - c.seated_drop) & (f_lateral < PLUG_HALF[1]) & (
             jnp.abs(f_local) < PLUG_HALF[0])
         tcp = jnp.select([ph == PUSH, ph == DESCEND, ph == PRESS], [tcp_push, tcp_desc, tcp_press],
@@ -273,7 +310,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                           [looks_upright, stopped, went_in], False)
         notice = jnp.where(first & seen, ts.tick, ts.notice_tick)
         reacted = (notice >= 0) & (ts.tick - notice >= p["reaction_ticks"])
-        hand_moved = jnp.where(jnp.linalg.norm(tcp - ts.tcp) > 1e-5, ts.tick, p["hand_moved"])
+        # (down the press: the xy corrections do not count, the hand is on its table)
+        hand_moved = jnp.where(jnp.abs(tcp[2] - ts.tcp[2]) > 1e-5, ts.tick, p["hand_moved"])
         ts = ts.replace(tcp=tcp, armed=jnp.where(ph == DESCEND, armed, ts.armed),
                         notice_tick=notice,
                         anchor=jnp.where(first & seen, f.at[:2].add(jnp.where(ph == PUSH, ahead, 0.0)),
@@ -289,7 +327,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
             ((ph == OVER) & near(goal_over, xy) & high & still, DESCEND),
             ((ph == DESCEND) & reacted, PRESS),
             ((ph == PRESS) & reacted, RETREAT),
-            ((ph == PRESS) & (notice < 0) & on_table, RETRY),
+            ((ph == PRESS) & (notice < 0) & (on_table | tipping), RETRY),
             ((ph == RETRY) & high, TO_SIDE),
         ]
         for cond, target in transitions:
@@ -300,7 +338,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         start_push = changed & (ph == TO_SIDE)
         return ts.replace(params={**p, "attempt": p["attempt"] + retry.astype(jnp.int32),
                                   "side": jnp.where(start_push, sgn, side), "scene": scene,
-                                  "offset": offset, "hand_moved": hand_moved})
+                                  "offset": offset, "hand_moved": hand_moved,
+                                  "lean_hist": lean_hist})
 
     @staticmethod
     def _select(phase, table):
@@ -319,6 +358,9 @@ class PlugInsert(base.ContactTask):
     mode_key = "tilt_side"
     mode_names = ("lean_back", "lean_forward")  # lean toward / away from the robot (socket -x / +x)
     config_class = PlugInsertConfig
+    # observation keys beyond the architecture's four, for the scripted operator only (no model
+    # obs_key reads them, nothing records them): name -> shape
+    operator_obs = {"plug_lean": ()}
 
     def build_model(self) -> mujoco.MjModel:
         m = super().build_model()
@@ -347,6 +389,11 @@ class PlugInsert(base.ContactTask):
                 "attempts": jnp.int32(0), "inserted_attempt": jnp.int32(0),
                 "max_depth": jnp.float32(0.0)}
         return data, info
+
+    def _observe(self, data, info, rng):
+        # the plug's live lean, for the scripted operator only (a person looking at the plug): no
+        # model obs_key reads it and nothing records it; env_state stays camera-like
+        return {**super()._observe(data, info, rng), "plug_lean": self.tilt(data).astype(jnp.float32)}
 
     def env_state(self, data, info):
         lean = info["tilt0"] if self.config.lean_observation == "initial" else data.qpos[self._t_q]

@@ -94,6 +94,9 @@ def test_plug_lean_can_be_the_initial_estimate_only():
     assert abs(tilt0) > 0.1
     assert float(initial.env_state(righted, state.info)[3]) == tilt0
     assert float(live.env_state(righted, state.info)[3]) == 0.0
+    # the scripted operator watches the plug itself (its live lean), apart from env_state
+    seen = initial._observe(righted, state.info, jax.random.key(3))
+    assert float(seen["plug_lean"]) == 0.0 and float(seen["env_state"][3]) == tilt0
     with pytest.raises(ValueError, match="lean_observation"):
         make("plug_insert", lean_observation="camera")
 
