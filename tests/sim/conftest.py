@@ -16,7 +16,6 @@ from sim.tasks.base import EXACT_POSE
 BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)
 SEED = 2024
 
-
 @pytest.fixture(scope="session")
 def demos():
     cache = {}

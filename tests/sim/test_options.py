@@ -74,9 +74,12 @@ def test_scripted_wipes_remove_the_marking(demos):
 def test_the_defaults_are_the_realistic_settings():
     """Issue 14: every command runs the motor-model servos, camera-like env_state and varied
     operators unless asked otherwise; a later edit must not silently revert them."""
+    # plug_insert keeps the sysID P law: under the motor model no demo passes its detent (the
+    # reason and the static-balance figures are in sim/tasks/plug_insert.py, PlugInsertConfig.servo)
+    motor_tasks = set(TASKS) - {"plug_insert"}
     for name, cls in TASKS.items():
         cfg = cls.default_config()
-        assert servo.preset_name(cfg.servo) == "xm_motor", name
+        assert servo.preset_name(cfg.servo) == ("xm_motor" if name in motor_tasks else "sysid_p"), name
         assert min(cfg.pose_noise_episode) > 0 and min(cfg.pose_noise_step) > 0, name
         op = cls.teleop_class.config_class()  # the task's operator: human variation on
         assert min(op.speed_spread, op.depth_spread, op.tremor, op.wrist_jitter, *op.view_delay_s) > 0, name
@@ -109,6 +112,9 @@ def test_plug_lean_is_the_initial_estimate_and_live_is_an_option():
     assert abs(tilt0) > 0.1
     assert float(initial.env_state(righted, state.info)[3]) == tilt0
     assert float(live.env_state(righted, state.info)[3]) == 0.0
+    # the scripted operator watches the plug itself (its live lean), apart from env_state
+    seen = initial._observe(righted, state.info, jax.random.key(3))
+    assert float(seen["plug_lean"]) == 0.0 and float(seen["env_state"][3]) == tilt0
     with pytest.raises(ValueError, match="lean_observation"):
         make("plug_insert", lean_observation="camera")
 
