@@ -2,14 +2,42 @@
 
 Importing `sim` first sets `XLA_FLAGS=--xla_cpu_use_fusion_emitters=false` (unless the user set
 XLA_FLAGS) before any test module initialises jax: MJX runs ~10x slower on the CPU without it.
+
+Each test process (each pytest-xdist worker) keeps one persistent compilation cache in a folder
+of its own, for its own compiles and for the `python -m ...` commands the tests start: a command
+then loads what the tests compiled in-process (the SIGKILL tests' train steps) instead of
+compiling it again, no test reads or writes the user's ~/.cache, and no two workers share a
+folder (jax writes cache entries without a lock, so a shared one could be read half-written).
 """
 
+import os
+import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
+import jax  # importing jax reads no XLA_FLAGS yet: its backend starts at the first computation
 import pytest
 
-import sim  # noqa: F401  (before any test module imports jax; the modules above do not)
+import sim  # noqa: F401  (sets XLA_FLAGS before any test runs a jax computation)
+from actjax import compile_cache
+
+_CACHE = pytest.StashKey[Path]()
+
+
+def pytest_configure(config):
+    folder = Path(tempfile.mkdtemp(prefix="actjax-tests-jax-cache-"))
+    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
+    config.stash[_CACHE] = folder
+    jax.config.update("jax_compilation_cache_dir", str(folder))  # before the first compile
+    os.environ[compile_cache.ENV] = str(folder)  # what entry_point uses in the commands started
+
+
+@pytest.fixture(scope="session")
+def jax_cache(pytestconfig) -> Path:
+    """This test process's persistent compilation cache folder (see above), for the commands a
+    test starts with its own environment (JAX_COMPILATION_CACHE_DIR)."""
+    return pytestconfig.stash[_CACHE]
 
 
 def _can_write(folder: Path) -> bool:

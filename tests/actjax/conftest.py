@@ -123,8 +123,3 @@ def dataset(tmp_path_factory) -> Path:
     write_synthetic_dataset(path, 3, lengths=(30, 50), seed=0)
     return path
 
-
-@pytest.fixture(scope="module")
-def jax_cache(tmp_path_factory) -> Path:
-    """A persistent compilation cache shared by the subprocesses of one test module."""
-    return tmp_path_factory.mktemp("jax_cache")

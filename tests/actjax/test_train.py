@@ -71,16 +71,18 @@ def test_debug_config_overfits_small_dataset(dataset, tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache):
-    steps = 200
+    # Killed after its second checkpoint, 40 steps before the end: the newest checkpoint is
+    # damaged, so the resume falls back to the first one and redoes 40-50 steps.
+    steps, every = 60, 10
     args = ["--config", "debug", "--data.path", str(dataset), "--data.val-fraction", "0",
             "--train.batch-size", str(BATCH), "--train.steps", str(steps), "--train.log-every", "1",
-            "--train.ckpt-every", "20", "--no-progress"]
+            "--train.ckpt-every", str(every), "--no-progress"]
     run = tmp_path / "killed"
     cmd = [sys.executable, "-m", "actjax.train", "--run-dir", str(run), *args]
     child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     deadline = time.time() + 1200  # generous: CI machines can be heavily loaded
-    while not (run / "checkpoints" / "40").exists():
+    while not (run / "checkpoints" / str(2 * every)).exists():
         assert child.poll() is None, child.stdout.read().decode()[-3000:]
         assert time.time() < deadline, "no checkpoint within 1200 s"
         time.sleep(0.05)
@@ -101,7 +103,7 @@ def test_sigkill_then_resume_gives_identical_losses(dataset, tmp_path, jax_cache
     assert f"step {latest}" in resumed.stderr and "fell back to step" in resumed.stderr
     assert "resuming" in resumed.stderr
     # Reference: the same run uninterrupted, in this process.
-    ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=20),
+    ref = train(_config(dataset, steps=steps, log_every=1, ckpt_every=every),
                 RunOptions(run_dir=tmp_path / "ref", progress=False))
     got, want = _train_losses(run), _train_losses(ref)
     assert sorted(got) == list(range(1, steps + 1))

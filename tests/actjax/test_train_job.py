@@ -119,13 +119,13 @@ def test_a_job_mixing_act_and_act_o_writes_each_run_folder(short_job, dataset):
 
 @pytest.mark.slow
 def test_sigkilled_job_resumes_bit_identically(dataset, tmp_path, jax_cache):
-    steps = 120
+    steps, every = 60, 10  # killed after the second checkpoint, 40 steps before the end
     folder = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "actjax.train", *job_args(dataset, steps, 20), "--run-dir", str(folder)]
+    cmd = [sys.executable, "-m", "actjax.train", *job_args(dataset, steps, every), "--run-dir", str(folder)]
     child = subprocess.Popen(cmd, env=_env(jax_cache), cwd=tmp_path, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     deadline = time.time() + 1200  # generous: CI machines can be heavily loaded
-    while not all((folder / name / "checkpoints" / "40").exists() for name in RUNS):
+    while not all((folder / name / "checkpoints" / str(2 * every)).exists() for name in RUNS):
         assert child.poll() is None, child.stdout.read().decode()[-3000:]
         assert time.time() < deadline, "no checkpoint within 1200 s"
         time.sleep(0.05)
@@ -140,10 +140,10 @@ def test_sigkilled_job_resumes_bit_identically(dataset, tmp_path, jax_cache):
                              text=True, timeout=1200)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert "resuming 4 runs" in resumed.stderr
-    if newest > 20:  # the other runs were a checkpoint ahead of RUNS[0]
+    if newest > every:  # the other runs were a checkpoint ahead of RUNS[0]
         assert "are redone" in resumed.stderr
     # Reference: the same job uninterrupted, in this process.
-    config, opts = parse_args(job_args(dataset, steps, 20) + ["--run-dir", str(tmp_path / "ref")])
+    config, opts = parse_args(job_args(dataset, steps, every) + ["--run-dir", str(tmp_path / "ref")])
     ref = train(config, opts)
     for name in RUNS:
         got = records(folder / name)
