@@ -13,6 +13,13 @@ from sim.seeds import record_keys
 
 BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)
 SEED = 2024
+RESETS = 300  # worlds of the `resets` fixture
+
+
+def reset_keys(n: int = RESETS):
+    """The reset keys of the `resets` fixture (a test resetting other task configs in the same
+    worlds uses them)."""
+    return jax.random.split(jax.random.key(7), n)
 
 
 @pytest.fixture(scope="session")
@@ -36,10 +43,10 @@ def resets():
     """Per task: jitted vmapped reset over many keys (cheap: no physics step inside)."""
     cache = {}
 
-    def get(name, n=300):
+    def get(name, n=RESETS):
         if (name, n) not in cache:
             task = get_demo_runner(name, BATCH).task
-            states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(7), n))
+            states = jax.jit(jax.vmap(task.reset))(reset_keys(n))
             cache[(name, n)] = (task, states)
         return cache[(name, n)]
 

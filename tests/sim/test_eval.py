@@ -1,9 +1,10 @@
 """sim.eval: the batched closed-loop evaluation program.
 
-MJX compiles cost 15-40 s each here (more under load), so every task gets ONE compiled program,
-shared through a session fixture: a controller that runs the scripted teleoperator in the loop
-for some episodes and plays a fixed action table for the others. The same program then scores
-the teleoperator, the replay of its leader commands, and a constant-action (broken) policy.
+MJX compiles cost 15-40 s each here (more under load), so the scoring checks compile nothing of
+their own: the session's compiled demo rollout of each task (conftest `demos`, sim.rollout's
+Rollout as sim.eval steps it) scores the scripted teleoperator, the replay of its leader commands
+and a constant-action (broken) policy in the same worlds. sim.eval itself compiles once here: a
+tiny policy on foam_stop, whose in-scan temporal ensembling is checked against the runtime.
 """
 
 from __future__ import annotations
@@ -16,63 +17,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import BATCH
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
 from actjax.checkpoint import read_config
 from sim import eval as sim_eval
-from sim.controllers import ReplayController, ScriptedController, policy_controller
 from sim.report import EvalOutcomes
-from sim.rollout import Rollout, pick_traces
-from sim.runs import EvalError, check_compatible, infer_task, load_checked, resolve_run
+from sim.runs import EvalError, check_compatible, infer_task, resolve_run
 from sim.seeds import EVAL_SEED_OFFSET, RECORD_SEED_LIMIT, SeedError, eval_keys, record_keys
 from sim.tasks import TASKS
-from sim.tasks import make as make_task
 from sim.wrench import ee_force_x
 
-M = 6  # teleop episodes per task; the batch is teleop | constant action [| policy]
-P = 3  # policy-in-the-loop episodes (foam_stop only)
+P = 3  # policy-in-the-loop episodes (foam_stop)
 HOME = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.0], np.float32)  # arm folded up, clear of objects
-TELEOP, TABLE, POLICY = 0, 1, 2
-
-
-class Harness:
-    """Per episode (params["source"]): the scripted teleoperator in the loop, a row of the action
-    table params["table"] (N, T, 7) played open loop, or a policy controller. All run every step
-    and jnp.where picks, so one compiled program serves every combination."""
-
-    def __init__(self, task, policy_ctrl=None, policy_keys=()):
-        self.teleop = ScriptedController(task)
-        self.replay = ReplayController()
-        self.policy, self.policy_keys = policy_ctrl, policy_keys
-
-    def init(self, batch_size):
-        raise TypeError("use init_from_states")
-
-    def init_from_states(self, states):
-        n = states.obs["qpos"].shape[0]
-        pc = self.policy.init(n) if self.policy is not None else ()
-        return self.teleop.init_from_states(states), self.replay.init(n), pc
-
-    def step(self, params, carry, obs):
-        tc, t, pc = carry
-        tc, action = self.teleop.step(None, tc, obs)
-        t, a_rep = self.replay.step(params["table"], t, obs)
-        action = jnp.where((params["source"] == TABLE)[:, None], a_rep, action)
-        if self.policy is not None:
-            pobs = {k: obs[k] for k in self.policy_keys}
-            pc, a_pol = self.policy.step(params["policy"], pc, pobs)
-            action = jnp.where((params["source"] == POLICY)[:, None], a_pol, action)
-        return (tc, t, pc), action
+TRACED = ("action", "qpos", "effort", "env_state")
 
 
 @dataclasses.dataclass
 class TaskRuns:
-    teleop_success: np.ndarray  # (M,)
-    replay_success: np.ndarray  # (M,)
-    constant_success: np.ndarray  # (2M,): both runs
+    teleop_success: np.ndarray  # (BATCH,): the session's scripted demos
+    replay_success: np.ndarray  # (BATCH,)
+    constant_success: np.ndarray  # (BATCH,)
     metric_names: list[str]
-    traces: dict  # run 1, (N, T, ...)
-    policy_run: Path | None = None
+    constant_traj: dict  # (BATCH, T, ...)
 
 
 def _tiny_config(cameras=()):
@@ -117,50 +84,40 @@ def _save_run(tmp_path, cfg, stats, name="run", random=True):
     return run
 
 
+def _success(metrics) -> dict[str, np.ndarray]:
+    """The success metrics of final metrics, as sim.eval.outcomes picks them."""
+    return {k: v for k, v in metrics.items() if k.startswith("success") and v.dtype == bool}
+
+
 @pytest.fixture(scope="session")
-def task_runs(tmp_path_factory):
-    """name -> TaskRuns, computed lazily: one compile per task, two runs of it."""
+def task_runs(demos):
+    """name -> TaskRuns: the session's compiled demo rollout of the task (conftest `demos`) plays
+    its scripted teleoperator, then in the same worlds (same reset keys and sensor noise) the
+    replay of its leader commands and a constant action: no compile of its own."""
     cache: dict[str, TaskRuns] = {}
 
     def get(name: str) -> TaskRuns:
-        if name in cache:
-            return cache[name]
-        task = make_task(name)
-        T = task.episode_steps
-        policy_ctrl, policy_params, run, p, policy_keys = None, None, None, 0, ()
-        if name == "foam_stop":  # the policy rides along in the same program
-            cfg = _tiny_config()
-            run = _save_run(tmp_path_factory.mktemp("policy"), cfg, _near_home_stats(cfg))
-            policy, policy_task, _ = load_checked(run)
-            assert policy_task.name == "foam_stop"
-            policy_ctrl, policy_params = policy_controller(policy)
-            p, policy_keys = P, cfg.model.obs_keys()
-        harness = Harness(task, policy_ctrl, policy_keys)
-        rollout = Rollout(task, harness, traces=pick_traces(("action", "qpos", "effort", "env_state")))
-        fn = rollout.program(T)
-        keys = eval_keys(seed=0, n=M)
-        keys_all = jnp.concatenate([keys, keys, eval_keys(seed=1, n=p)])
-        source = np.array([TELEOP] * M + [TABLE] * M + [POLICY] * p)
-        table = np.broadcast_to(HOME, (2 * M + p, T, 7)).copy()
-        # run 1: teleop on episodes 0..M-1, constant action on a copy of them [, the policy]
-        params = {"table": jnp.asarray(table), "source": jnp.asarray(source),
-                  "policy": policy_params}
-        compiled = fn.lower(params, keys_all).compile()
-        states, traces = compiled(params, keys_all)
-        _, s1 = sim_eval.outcomes(task, states)
-        traces = {k: np.asarray(v) for k, v in traces.items()}
-        # run 2: replay the teleop's leader commands open loop (same reset keys), constant again
-        table[:M] = traces["action"][:M]
-        source[:M] = TABLE
-        states, _ = compiled({**params, "table": jnp.asarray(table),
-                              "source": jnp.asarray(source)}, keys_all)
-        _, s2 = sim_eval.outcomes(task, states)
-        cache[name] = TaskRuns(s1["success"][:M], s2["success"][:M],
-                               np.concatenate([s1["success"][M:2 * M], s2["success"][M:2 * M]]),
-                               sorted(s1), traces, run)
+        if name not in cache:
+            d = demos(name)
+            ro, keys, leader = d["rollout"], d["keys"], d["traj"]["leader_qpos"]
+            _, replayed, _ = ro.run(keys, leader=leader)
+            constant_traj, constant, _ = ro.run(keys, leader=np.broadcast_to(HOME, leader.shape))
+            cache[name] = TaskRuns(_success(d["metrics"])["success"], _success(replayed)["success"],
+                                   _success(constant)["success"], sorted(_success(d["metrics"])),
+                                   constant_traj)
         return cache[name]
 
     return get
+
+
+@pytest.fixture(scope="session")
+def policy_eval(tmp_path_factory):
+    """A random tiny act_o_tau policy evaluated on foam_stop by sim.eval (P episodes, traced)."""
+    cfg = _tiny_config()
+    run = _save_run(tmp_path_factory.mktemp("policy"), cfg, _near_home_stats(cfg))
+    result = sim_eval.evaluate_checkpoint(run, task="foam_stop", episodes=P, record=TRACED,
+                                          show_progress=False)
+    return run, {k: np.asarray(v) for k, v in result.traces.items()}
 
 
 @pytest.mark.slow
@@ -174,11 +131,11 @@ def test_constant_action_scores_zero(task_runs, name):
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_teleop_replay_scores_like_teleop(task_runs, name):
     runs = task_runs(name)
-    k_tel, k_rep = int(runs.teleop_success.sum()), int(runs.replay_success.sum())
-    # the scripted teleoperator succeeds >= 95 % (issue 4); with M episodes allow one failure
-    assert k_tel >= M - 1, f"{name}: teleop succeeded in only {k_tel}/{M} evaluation episodes"
+    k_tel, k_rep, n = int(runs.teleop_success.sum()), int(runs.replay_success.sum()), BATCH
+    # the scripted teleoperator succeeds >= 95 % (issue 4); with n episodes allow one failure
+    assert k_tel >= n - 1, f"{name}: teleop succeeded in only {k_tel}/{n} episodes"
     # same reset keys + deterministic physics: replaying its commands reproduces its episodes
-    assert abs(k_rep - k_tel) <= 1, f"{name}: replay {k_rep}/{M} vs teleop {k_tel}/{M}"
+    assert abs(k_rep - k_tel) <= 1, f"{name}: replay {k_rep}/{n} vs teleop {k_tel}/{n}"
     if name == "plug_insert":
         assert {"success_1attempt", "success_2attempt"} <= set(runs.metric_names)
 
@@ -219,15 +176,14 @@ def _reference_ensemble(chunks: np.ndarray, k: float) -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_in_scan_temporal_ensembling_equals_runtime(task_runs):
+def test_in_scan_temporal_ensembling_equals_runtime(policy_eval):
     """The policy's actions inside the evaluation scan equal ACT's temporal ensembling computed
     by the runtime (Policy.load + infer_chunk, outside any scan) on the same observations."""
     from actjax.policy import Policy
 
-    runs = task_runs("foam_stop")
-    tr = {k: v[2 * M:] for k, v in runs.traces.items()}  # the policy episodes
+    run, tr = policy_eval
     T = tr["action"].shape[1]
-    runtime = Policy.load(runs.policy_run)
+    runtime = Policy.load(run)
     chunks = np.stack([runtime.infer_chunk({k: tr[k][:, t] for k in runtime.config.model.obs_keys()})
                        for t in range(T)])
     want = np.moveaxis(_reference_ensemble(chunks, runtime.config.runtime.ensemble_k), 0, 1)
@@ -237,12 +193,11 @@ def test_in_scan_temporal_ensembling_equals_runtime(task_runs):
 
 
 @pytest.mark.slow
-def test_foam_force_proxy_sees_the_contact(task_runs):
+def test_foam_force_proxy_sees_the_contact(demos, task_runs):
     """Fₓ in the TCP frame (tool axis) is ~0 in free space and positive when pressing the foam."""
-    runs = task_runs("foam_stop")
-    tr = runs.traces
-    fx_tel = ee_force_x(tr["qpos"][:M], tr["effort"][:M])
-    fx_const = ee_force_x(tr["qpos"][M:2 * M], tr["effort"][M:2 * M])
+    tel, const = demos("foam_stop")["traj"], task_runs("foam_stop").constant_traj
+    fx_tel = ee_force_x(tel["follower_qpos"], tel["follower_effort"])
+    fx_const = ee_force_x(const["follower_qpos"], const["follower_effort"])
     end_tel, end_const = fx_tel[:, -50:].mean(), np.abs(fx_const[:, -50:]).mean()
     assert end_tel > 0.3 and end_tel > 3 * end_const, (end_tel, end_const)
 

@@ -7,17 +7,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import reset_keys
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
 from sim import cue, seeds
 from sim.tasks import TASKS, make
 from sim.tasks.teleop import HUMAN_VARIATION
 
-N_RESETS = 400
 
-
-def _resets(task, n=N_RESETS, seed=3):
-    return jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(seed), n))
+def _resets(task):
+    """Resets of `task` in the worlds of the session's `resets` fixture."""
+    return jax.jit(jax.vmap(task.reset))(reset_keys())
 
 
 # ---------------------------------------------------------------------- board wipe: marker removal
@@ -70,8 +70,8 @@ def test_scripted_wipes_remove_the_marking(demos):
 
 # ---------------------------------------------------------------------- camera-like env_state
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_pose_noise_has_its_std_and_is_off_by_default(name):
-    exact = _resets(make(name))
+def test_pose_noise_has_its_std_and_is_off_by_default(name, resets):
+    _, exact = resets(name)  # the default config's, compiled once per session
     assert "pose_error" not in exact.info
     pose = np.asarray(exact.obs["env_state"])[:, :3]
     truth = np.asarray(exact.info["pose"])
