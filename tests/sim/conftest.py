@@ -15,6 +15,14 @@ from sim.tasks.base import EXACT_POSE
 
 BATCH = 12  # episodes per task in tests (the >= 95 % figures come from `python -m sim.record`)
 SEED = 2024
+RESETS = 300  # worlds of the `resets` fixture
+
+
+def reset_keys(n: int = RESETS):
+    """The reset keys of the `resets` fixture (a test resetting other task configs in the same
+    worlds uses them)."""
+    return jax.random.split(jax.random.key(7), n)
+
 
 @pytest.fixture(scope="session")
 def demos():
@@ -40,12 +48,12 @@ def resets():
     cache = {}
     tasks = {}
 
-    def get(name, n=300):
+    def get(name, n=RESETS):
         if (name, n) not in cache:
             if name not in tasks:
                 tasks[name] = make(name, **EXACT_POSE)
             task = tasks[name]
-            states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(7), n))
+            states = jax.jit(jax.vmap(task.reset))(reset_keys(n))
             cache[(name, n)] = (task, states)
         return cache[(name, n)]
 

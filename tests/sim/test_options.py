@@ -8,18 +8,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import reset_keys
 
 import sim  # noqa: F401  (XLA flag before jax initialises)
 from sim import servo
 from sim.tasks import TASKS, make
-from sim.tasks.base import EXACT_POSE
 from sim.tasks.teleop import EXACT_OPERATOR
 
-N_RESETS = 400
 
-
-def _resets(task, n=N_RESETS, seed=3):
-    return jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(seed), n))
+def _resets(task):
+    """Resets of `task` in the worlds of the session's `resets` fixture."""
+    return jax.jit(jax.vmap(task.reset))(reset_keys())
 
 
 # ---------------------------------------------------------------------- board wipe: marker removal
@@ -89,8 +88,8 @@ def test_the_defaults_are_the_realistic_settings():
 
 # ---------------------------------------------------------------------- camera-like env_state
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_pose_noise_has_its_std_and_exact_pose_turns_it_off(name):
-    exact = _resets(make(name, **EXACT_POSE))
+def test_pose_noise_has_its_std_and_exact_pose_turns_it_off(name, resets):
+    _, exact = resets(name)  # EXACT_POSE resets (the session's, compiled once)
     assert "pose_error" not in exact.info
     pose = np.asarray(exact.obs["env_state"])[:, :3]
     truth = np.asarray(exact.info["pose"])
