@@ -527,8 +527,8 @@ class Args:
     episodes: int = 8
     """Episodes per task (one batch; at most 64 on a CPU)."""
     servo: tuple[str, ...] = ("xm_motor", "sysid_p")
-    """Servo preset(s) (sim.servo.PRESETS; xm_motor is the tasks' default); a sweep varies the
-    first."""
+    """Servo preset(s) (sim.servo.PRESETS; xm_motor is every task's default but plug_insert's); a
+    sweep varies the first."""
     sweep: str | None = None
     """PARAM=v1,v2,...: a field of the first servo preset or of the task config."""
     out: str | None = None

@@ -9,7 +9,7 @@ the system-identified ALOHA follower gains [N*m/rad] and torque limits [N*m] (Mu
 aloha.xml, BSD-3-Clause); the gripper values follow its finger servo (2000 N/m) mapped through the
 0.025625 m/rad finger coupling.
 
-``"xm_motor"`` (`MotorServoConfig`, the tasks' default `TaskConfig.servo`): the X-series position
+``"xm_motor"`` (`MotorServoConfig`, `TaskConfig.servo`'s default; plug_insert keeps `sysid_p`, see its config): the X-series position
 controller as the ROBOTIS e-manual writes it, driving a DC motor model of the XM540-W270 /
 XM430-W350, so that stall torque, no-load speed, stiffness and Present Current all follow from the
 datasheet figures:

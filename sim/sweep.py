@@ -12,7 +12,7 @@ writes it) means `servo.<field>`. A VALUE is parsed by the type of the value it 
 * a number (`400`, `0.5`), or `xK`: K times the value it replaces (`x0`, `x3`: current noise ×0 /
   ×3). A per-joint field (a tuple of 7) takes one number for every joint or `xK` for each;
 * `true` / `false` for a flag; a preset name for `servo` (sim.servo.PRESETS: `xm_motor`, the
-  tasks' default, or `sysid_p`);
+  tasks' default, or `sysid_p`, plug_insert's);
 * the config's own checks apply (`servo.latency_ticks=2` is refused: the bus model has 0 or 1).
 
 `demos` is the study's own setting (demonstrations per dataset), not a config field: sweeps
