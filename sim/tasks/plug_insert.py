@@ -56,13 +56,20 @@ the leader 20 mm above its table and the follower slid ~40 mm forward, off the t
 joints reaches its stall torque: the limit is the servos' stiffness against how far down the
 leader can go, not the motors.
 
-Not yet reached under the realistic settings (issue 14; sim.cue's CueProgram, the varied operator,
-camera-like pose noise, lean_observation="initial", 16 episodes of seed 0): with `sysid_p` 13/16
-demos insert within 9 s, 14/16 within 15 s (lean_forward 8/8, lean_back 6/8: in three lean_back
-episodes the plug is seen leaning > 10 deg as the press starts, so the operator retries; two of
-those run out of time or attempts); with `xm_motor` 0/16 within 15 s: every press stalls at the
-detent's peak (max depth <= 3 mm, 40 N), and the plugs tip over under the press (end leans up to
-34 deg). The leader replay equals the demo (13/16 sysid_p within 9 s before this operator view).
+Not yet reached under the realistic settings (issue 14; the default operator, camera-like pose
+noise, lean_observation="initial", record_keys(0, 16), 9 s). Why lean_back episodes failed: the
+push overshot. Slowing down only for the lean as seen (a view delay late, then a reaction time),
+the pads (30-50 mm/s, the follower running on past the stopping hand) pushed the plug 5-22 deg past
+upright in both modes. The press does not treat the two sides alike: pressed, the follower slides
+forward (+x) on the top, so it rights a plug leaning toward the robot (lean_forward's overshoot,
+8/8) and tips one leaning away further over (lean_back's: 17-45 deg as the press starts, a retry
+with too little time left): 12/16 (lean_back 4/8). The operator now slows the push for the lean it
+will see once it has reacted (the seen rate over 0.2 s carried on over view delay + reaction):
+14/16 (lean_back 6/8, lean_forward 8/8); the two failures still overshoot (+9, +16 deg). Tried
+and dropped: heading the hand for where the pads meet an upright plug's side (the camera-like
+socket pose is off by up to 17 mm: pushes crept for 3-4 s, 13/16) and re-pushing a plug seen past
+upright before descending (the second push takes ~4 s and overshoots again: 11/16). With
+`xm_motor` 0/16 within 15 s: every press stalls at the detent's peak (max depth <= 3 mm, 40 N).
 """
 
 from __future__ import annotations
@@ -125,6 +132,9 @@ class PlugInsertConfig(base.TaskConfig):
 
 
 # ---------------------------------------------------------------------- scripted teleoperator
+# looks over which the operator judges how fast the plug's lean changes (0.2 s: at full push speed
+# the lean changes 10-15 deg in it, several eye errors' worth)
+LEAN_RATE_TICKS = 10
 TO_SIDE, SIDE_DOWN, PUSH, LIFT, OVER, DESCEND, PRESS, RETREAT, RETRY = range(9)
 
 
@@ -207,7 +217,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                 "scene": jnp.zeros((3,), jnp.float32), "offset": jnp.zeros((3,), jnp.float32),
                 "hand_moved": jnp.int32(0),
                 # the plug's lean as seen (newest last, for the view delay) and the eye's noise seed
-                "lean_hist": jnp.zeros((self.max_delay + 1,), jnp.float32),
+                "lean_hist": jnp.zeros((self.max_delay + 1 + LEAN_RATE_TICKS,), jnp.float32),
                 "eye_seed": jax.random.randint(r[6], (), 0, 2**31 - 1)}
 
     def init(self, rng, obs, start_cmd):
@@ -218,13 +228,16 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
                                   "lean_hist": lean})
 
     def seen_lean(self, obs, ts):
-        """(lean history, the lean the operator sees now): the plug's live lean `view_delay` late,
-        with the eye's per-look error."""
+        """(lean history, the lean the operator sees now, how fast it is seen changing [rad/s]):
+        the plug's live lean `view_delay` late, with the eye's per-look error; the rate over the
+        last `LEAN_RATE_TICKS` looks (each with its error)."""
         p = ts.params
         hist = jnp.concatenate([p["lean_hist"][1:], obs["plug_lean"][None].astype(jnp.float32)])
-        late = hist[self.max_delay - p["view_delay"]] if self.max_delay > 0 else hist[-1]
+        i = self.max_delay + LEAN_RATE_TICKS - p.get("view_delay", 0)
         eye = jax.random.fold_in(jax.random.PRNGKey(p["eye_seed"]), ts.tick)
-        return hist, late + self.config.lean_view_noise * jax.random.normal(eye, ())
+        err = self.config.lean_view_noise * jax.random.normal(eye, (2,))
+        late, before = hist[i] + err[0], hist[i - LEAN_RATE_TICKS] + err[1]
+        return hist, late, (late - before) / (LEAN_RATE_TICKS * self.dt)
 
     def plan(self, obs, ts):
         c, p = self.config, ts.params
@@ -233,7 +246,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         scene = p["scene"] + (obs["env_state"][:3] - p["scene"]) / (ts.tick + 1).astype(jnp.float32)
         center = scene[:2]
         u = jnp.stack([jnp.cos(scene[2]), jnp.sin(scene[2])])  # socket x axis: the lean direction
-        lean_hist, tilt = self.seen_lean(obs, ts)  # the operator watches the plug (not env_state)
+        lean_hist, tilt, tilt_rate = self.seen_lean(obs, ts)  # the operator watches the plug (not env_state)
         face = jnp.float32(self.task.mj_model.body("socket").pos[2])
         top = face + PLUG_HEIGHT  # where the upright plug's top is seen
         above = top + c.approach_clearance
@@ -284,7 +297,13 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         # lean as seen). The pads are seen `view_delay` late: a person judges where they are now by
         # carrying the motion seen on over that delay (their own lag, not the arm's)
         ahead = v[:2] * (p.get("view_delay", 0) * dt)
-        speed = p["push_speed"] * jnp.clip(side * tilt / 0.15, c.push_slow, 1.0)
+        # ... and slows down for the lean the same way: for a plug seen righting itself, where it
+        # will be once the hand has reacted (its seen rate carried on over the view delay and the
+        # reaction time). Slowing down for the lean as seen, the push (1-1.5 rad/s of lean at full
+        # speed) stops 15-25 deg past upright.
+        horizon = (p.get("view_delay", 0) + p["reaction_ticks"]) * dt
+        coming = side * tilt + jnp.minimum(side * tilt_rate, 0.0) * horizon  # lean left to right
+        speed = p["push_speed"] * jnp.clip(coming / 0.15, c.push_slow, 1.0)
         looks_upright = side * tilt <= residual
         # once decided, the hand stops where it holds the pads where they looked upright (anchor,
         # plus the offset) while the reaction time runs: the follower, lagging under the push,
