@@ -65,7 +65,9 @@ forward (+x) on the top, so it rights a plug leaning toward the robot (lean_forw
 8/8) and tips one leaning away further over (lean_back's: 17-45 deg as the press starts, a retry
 with too little time left): 12/16 (lean_back 4/8). The operator now slows the push for the lean it
 will see once it has reacted (the seen rate over 0.2 s carried on over view delay + reaction):
-14/16 (lean_back 6/8, lean_forward 8/8); the two failures still overshoot (+9, +16 deg). Tried
+14/16 (lean_back 6/8, lean_forward 8/8; record_keys(1, 16): 13/16, lean_back 4/7, lean_forward
+9/9); the failures still overshoot (+9 to +16 deg), or the press slides off a near-upright
+plug's top and tips it forward. Tried
 and dropped: heading the hand for where the pads meet an upright plug's side (the camera-like
 socket pose is off by up to 17 mm: pushes crept for 3-4 s, 13/16) and re-pushing a plug seen past
 upright before descending (the second push takes ~4 s and overshoots again: 11/16). With
