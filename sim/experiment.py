@@ -1,9 +1,11 @@
 """The study in simulation: `python -m sim.experiment --tasks ... --variants ... --seeds ...`.
 
 For every task: record demonstrations with the scripted teleoperator if the dataset is missing
-(sim.record, in this process); train every (variant, seed) of the task, grouped into jobs that
-train as one vmapped program (actjax.job): all seeds of a variant, together with the variant of
-the same parameter shapes (act with act_o, act_tau with act_o_tau), over the task's dataset;
+(sim.record, in this process; every recording of a task simulates as many worlds as its largest
+demos value, at most 64, so that a demos sweep records with one compiled program); train every
+(variant, seed) of the task, grouped into jobs that train as one vmapped program (actjax.job):
+all seeds of a variant, together with the variant of the same parameter shapes (act with act_o,
+act_tau with act_o_tau), over the task's dataset;
 evaluate all the task's finished runs in ONE batched MJX program (sim.eval.evaluate_runs: the
 physics compiles once per task, the policies ride in it stacked per parameter shape), unless an
 earlier invocation already saved their rollouts; then write into one results folder:
@@ -104,6 +106,9 @@ END_MARGIN_S = 30.0
 # mode falls short with probability < 1e-4 at 200 per mode (results.md names any that did).
 MODE_MARGIN = 1.25
 
+
+# Worlds a recording simulates together at most (sim.record --batch's default).
+RECORD_WORLDS = 64
 
 # Compiled evaluation programs and task objects (whose recording programs sim.record caches), kept
 # for the process: chunks run from Python one after another (tests) compile each program once.
@@ -356,6 +361,17 @@ class Point:
     force_x: bool  # keep the Fₓ traces in its rollouts (the base study's Foam Stop figure)
 
 
+def record_worlds(points: list[Point]) -> dict[str, int]:
+    """Per task: the worlds every recording of it simulates together, its largest demos value of
+    all points (capped at RECORD_WORLDS), so that a demos sweep records with ONE compiled program
+    per task physics instead of one per value (the episodes do not depend on it: sim.record)."""
+    worlds: dict[str, int] = {}
+    for point in points:
+        for task in point.tasks:
+            worlds[task] = max(worlds.get(task, 1), min(point.demos, RECORD_WORLDS))
+    return worlds
+
+
 def study_points(args: Args, out: Path) -> tuple[Point, list[tuple[sim_sweep.Sweep, list[tuple[str, Point]]]]]:
     """The base point and, per --sweep, (value label, point) in the order given; every setting is
     checked here, before any work."""
@@ -461,6 +477,8 @@ def main(argv: list[str] | None = None) -> Path:
     check_record_seed(args.record_seed)
     out = Path(args.out or f"results/{time.strftime('%Y%m%d-%H%M%S')}")
     base, sweeps = study_points(args, out)
+    points = [base] + [p for _, series in sweeps for _, p in series]
+    worlds = record_worlds(points)
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "experiment.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
@@ -535,7 +553,8 @@ def main(argv: list[str] | None = None) -> Path:
             console.print(f"[bold cyan]{where}: recording {point.demos} demonstrations into {data}")
             if data.exists():  # this study's own recording, interrupted: record it again
                 shutil.rmtree(data)
-            sim_record.record(task_obj, point.demos, args.record_seed, data, batch=64, plot=False)
+            sim_record.record(task_obj, point.demos, args.record_seed, data, batch=RECORD_WORLDS,
+                              plot=False, worlds=worlds[task])
             did("record", task, t0, tally, point, dataset=str(data))
         for job in jobs:
             if not args.whole_tasks and not clock.fits(MIN_TRAIN_S):
@@ -582,7 +601,7 @@ def main(argv: list[str] | None = None) -> Path:
         return None
 
     stopped = None
-    for point in [base] + [p for _, series in sweeps for _, p in series]:
+    for point in points:
         for task in point.tasks:
             stopped = work_on(point, task)
             if stopped:

@@ -139,12 +139,16 @@ class DemoRunner:
         return traj, metrics, modes
 
 
-@functools.lru_cache(maxsize=8)
 def get_demo_runner(task_name, batch: int, chunk: int = CHUNK, world: bool = False,
                     teleop=None) -> DemoRunner:
     """Shared compiled runners (tests and the CLI reuse one per task and batch size). `task_name`:
     a registered name (default config), or a task object (e.g. sim.experiment's swept physics);
     `teleop` an operator of that task object (default its own)."""
+    return _demo_runner(task_name, batch, chunk, world, teleop)  # one cache key however called
+
+
+@functools.lru_cache(maxsize=8)
+def _demo_runner(task_name, batch: int, chunk: int, world: bool, teleop) -> DemoRunner:
     task = make(task_name) if isinstance(task_name, str) else task_name
     return DemoRunner(task, batch=batch, chunk=chunk, world=world, teleop=teleop)
 
@@ -230,12 +234,23 @@ def plot_cue(task, traj, modes, path: Path, joint: int = 1) -> Path:
 
 def record(task_name, episodes: int, seed: int, out: Path, batch: int, plot: bool,
            exist_ok: bool = False, cameras: tuple[str, ...] = (),
-           image_size: tuple[int, int] = (120, 160)) -> dict:
-    """Record `episodes` demonstrations of `task_name` (a registered name or a task object)."""
+           image_size: tuple[int, int] = (120, 160), worlds: int | None = None) -> dict:
+    """Record `episodes` demonstrations of `task_name` (a registered name or a task object).
+
+    `worlds`: episodes simulated together (default min(batch, episodes)); recordings of several
+    episode counts of one task that pass the same `worlds` share one compiled program (the worlds
+    beyond the last episode are simulated and dropped). Episode i is the same world whatever the
+    count: its reset and sensor-noise keys are the i-th of a split whose first keys do not depend
+    on the split's length (jax's partitionable threefry). Its numbers agree to float32 rounding:
+    XLA compiles each batch width on its own (CPU, 1 s of Foam Stop: 4, 5 and 12 worlds gave
+    bit-identical episodes, 17 worlds a leader command 4e-9 rad off); summary.json names `worlds`."""
     if episodes < 1:
         raise RecordError(f"--episodes must be >= 1, got {episodes}")
     keys = record_keys(seed, episodes)  # refuses evaluation's seeds before anything is written
-    runner = get_demo_runner(task_name, min(batch, episodes), world=bool(cameras))
+    worlds = min(batch, episodes) if worlds is None else worlds
+    if worlds < 1:
+        raise RecordError(f"worlds must be >= 1, got {worlds}")
+    runner = get_demo_runner(task_name, worlds, world=bool(cameras))
     task = runner.task
     task_name = task.name
     # a wrong camera name or size fails here, before the store is created
@@ -268,7 +283,7 @@ def record(task_name, episodes: int, seed: int, out: Path, batch: int, plot: boo
     modes = np.concatenate(all_modes)
     metrics = {k: np.concatenate([m[k] for m in all_metrics]) for k in all_metrics[0]}
     summary = success_summary(task, metrics, modes)
-    summary["seed"] = seed
+    summary["seed"], summary["worlds"] = seed, runner.batch
     (Path(out) / "summary.json").write_text(json.dumps(summary, indent=2))
     if plot:
         traj = {k: np.concatenate([t[k] for t in all_traj]) for k in all_traj[0]}

@@ -3,11 +3,13 @@ study is planned into jobs of same-shape runs and into chunks of limited time; a
 chunk after chunk, resumes from a packed copy without checkpoints and evaluates each task's runs
 in one compiled program."""
 
+import collections
 import contextlib
 import io
 import json
 import logging
 import os
+import re
 import time
 
 import jax
@@ -136,18 +138,20 @@ TINY = ["--tasks", "foam_stop", "--variants", "act", "act_o_tau", "--seeds", "0"
         "--config-set", "model.chunk=8", "model.hidden_dim=16", "model.ff_dim=32", "model.n_heads=2",
         "model.n_encoder_layers=1", "model.n_decoder_layers=1", "model.n_vae_encoder_layers=1",
         "model.latent_dim=4", "train.val_every=3", "train.ckpt_every=3", "train.log_every=3"]
-SWEEP = ["--sweep", "demos=4,5", "--sweep-variants", "act", "act_o_tau"]
+SWEEP = ["--sweep", "demos=3,4", "--sweep-variants", "act", "act_o_tau"]
 
 
 @contextlib.contextmanager
-def eval_compiles():
-    """Counts XLA compilations of sim.eval's evaluation program while the block runs."""
-    seen = []
+def program_compiles():
+    """Counts XLA compilations while the block runs, per jitted function: "evaluation_program"
+    (sim.eval's) and "advance" (sim.record's scripted-demo rollout)."""
+    seen = collections.Counter()
 
     class Handler(logging.Handler):
         def emit(self, record):
-            if record.getMessage().startswith("Finished XLA compilation of jit(evaluation_program)"):
-                seen.append(record.getMessage())
+            match = re.match(r"Finished XLA compilation of jit\((\w+)\)", record.getMessage())
+            if match:
+                seen[match[1]] += 1
 
     handler, jax_logger = Handler(), logging.getLogger("jax")
     before = (jax.config.jax_log_compiles, jax_logger.propagate)
@@ -176,18 +180,18 @@ def chain(tmp_path_factory):
     common = TINY + ["--data-root", str(root / "data")]
     got = {}
     out = io.StringIO()
-    with contextlib.redirect_stdout(out):  # a chunk of 0.01 min: only the first piece of work
-        main(common + ["--out", str(a), "--chunk-minutes", "0.01"])
-    got["chunk1"], got["chunk1_out"] = _work(a), out.getvalue()
+    with contextlib.redirect_stdout(out), program_compiles() as compiles:  # a chunk of 0.01 min:
+        main(common + ["--out", str(a), "--chunk-minutes", "0.01"])  # only the first piece of work
+    got["chunk1"], got["chunk1_out"], got["chunk1_compiles"] = _work(a), out.getvalue(), compiles
     got["chunk1_rollouts"] = (a / "rollouts").exists()
-    with eval_compiles() as compiles:
+    with program_compiles() as compiles:
         main(common + ["--out", str(a), "--chunk-minutes", "0", "--whole-tasks"])
-    got["chunk2"], got["chunk2_compiles"] = _work(a), len(compiles)
+    got["chunk2"], got["chunk2_compiles"] = _work(a), compiles
     # what a GPU call brings back: the folder without checkpoints; the next call carries it
     unpack(pack(a, root / "packed"), b)
-    with eval_compiles() as compiles:
+    with program_compiles() as compiles:
         main(common + SWEEP + ["--out", str(b), "--chunk-minutes", "0", "--whole-tasks"])
-    got["chunk3"], got["chunk3_compiles"] = _work(b), len(compiles)
+    got["chunk3"], got["chunk3_compiles"] = _work(b), compiles
     main(common + SWEEP + ["--out", str(b), "--chunk-minutes", "0"])
     got["chunk4"] = _work(b)
     return a, b, got
@@ -197,21 +201,22 @@ def chain(tmp_path_factory):
 def test_the_study_runs_chunk_after_chunk_and_resumes_without_checkpoints(chain):
     a, b, got = chain
     # chunk 1: the recording, then no time to train; it names the command of the next chunk
-    assert [w["kind"] for w in got["chunk1"]] == ["record"]
+    assert [w["kind"] for w in got["chunk1"]] == ["record"] and got["chunk1_compiles"]["advance"] == 1
     assert f"--out {a}" in " ".join(got["chunk1_out"].split()) and not got["chunk1_rollouts"]
     # chunk 2: both jobs (act; act_o_tau) and ONE evaluation program for the task's 4 runs
     assert [w["kind"] for w in got["chunk2"]] == ["train", "train", "eval", "task"]
-    assert got["chunk2_compiles"] == 1
+    assert got["chunk2_compiles"]["evaluation_program"] == 1
     assert sorted(p.name for p in (a / "rollouts").iterdir()) == [
         f"foam_stop-{v}-seed{s}.npz" for v in ("act", "act_o_tau") for s in (0, 1)]
     # chunk 3 on the packed copy (no checkpoints): the base runs are not trained again; the
-    # swept value demos=4 is the base study, demos=5 its own point, evaluated with the compiled
-    # program of chunk 2 (same shapes, physics and episodes)
+    # swept value demos=4 is the base study, demos=3 its own point, recorded with the compiled
+    # program of chunk 1 (every recording of a task simulates its largest demos value of worlds)
+    # and evaluated with the compiled program of chunk 2 (same shapes, physics and episodes)
     assert not list((b / "runs").rglob("checkpoints"))  # the base runs were not trained again
     assert [(w["kind"], w["point"]) for w in got["chunk3"]] == [
-        ("record", "demos=5"), ("train", "demos=5"), ("train", "demos=5"), ("eval", "demos=5"),
-        ("task", "demos=5")]
-    assert got["chunk3_compiles"] == 0
+        ("record", "demos=3"), ("train", "demos=3"), ("train", "demos=3"), ("eval", "demos=3"),
+        ("task", "demos=3")]
+    assert got["chunk3_compiles"]["advance"] == 0 and got["chunk3_compiles"]["evaluation_program"] == 0
     assert got["chunk4"] == []  # complete: nothing left to do
     meta = json.loads((b / "experiment.json").read_text())
     assert meta["complete"] and meta["provenance"]["versions"]["mujoco-mjx"] != "not installed"
@@ -222,11 +227,11 @@ def test_the_study_runs_chunk_after_chunk_and_resumes_without_checkpoints(chain)
 def test_the_study_report_has_spread_paper_sweep_and_provenance(chain):
     _, b, _ = chain
     md = (b / "results.md").read_text()
-    for part in ("## Per-seed spread", "## Beside the paper", "## Sweep: demos", "demos=5",
+    for part in ("## Per-seed spread", "## Beside the paper", "## Sweep: demos", "demos=3",
                  "Code: commit", "mujoco-mjx", "![sweep demos](sweep_demos.png)"):
         assert part in md, part
     assert (b / "sweep_demos.png").stat().st_size > 0 and (b / "foam_force.png").exists()
-    assert "| act |" in (b / "sweeps" / "demos-5" / "results.md").read_text()
+    assert "| act |" in (b / "sweeps" / "demos-3" / "results.md").read_text()
     for run in (b / "runs").iterdir():
         assert {"metrics.jsonl", "best.json", "config.json"} <= {p.name for p in run.iterdir()}
 

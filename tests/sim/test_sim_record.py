@@ -15,15 +15,16 @@ pytestmark = pytest.mark.slow
 
 
 def test_record_writes_the_demos(demos, tmp_path):
-    out = tmp_path / "foam"
-    argv = ["--task", "foam_stop", "--episodes", str(BATCH), "--batch", str(BATCH),
-            "--seed", str(SEED), "--out", str(out), "--plot"]
-    summary = record.main(argv)  # reuses the session's compiled rollout (same task and batch)
+    out, n = tmp_path / "foam", BATCH - 1
     d = demos("foam_stop")
+    # n episodes in the session's BATCH worlds (its compiled rollout: sim.experiment records every
+    # demos value of a task so): the same episodes as the first n of BATCH
+    summary = record.record("foam_stop", n, SEED, out, batch=64, plot=True, worlds=BATCH)
+    assert record.get_demo_runner("foam_stop", BATCH) is d["rollout"]  # nothing compiled anew
     store = EpisodeStore.open(out)
-    assert len(store) == BATCH
+    assert len(store) == n
     assert store.meta.task == "foam_stop" and store.meta.fps == 50.0 and store.meta.env_state_dim == 3
-    for i in (0, BATCH - 1):
+    for i in (0, n - 1):
         ep = store[i]
         assert ep.follower_qpos.shape == (d["task"].episode_steps, 7)
         np.testing.assert_array_equal(ep.leader_qpos, d["traj"]["leader_qpos"][i])
@@ -32,12 +33,13 @@ def test_record_writes_the_demos(demos, tmp_path):
         assert ep.labels["mode"] == d["task"].mode_names[d["modes"][i]]
         assert ep.success == bool(d["metrics"]["success"][i])
     saved = json.loads((out / "summary.json").read_text())
-    assert saved["success"] == pytest.approx(float(d["metrics"]["success"].mean()))
-    assert sum(v["episodes"] for v in saved["per_mode"].values()) == BATCH
+    assert saved["success"] == pytest.approx(float(d["metrics"]["success"][:n].mean()))
+    assert sum(v["episodes"] for v in saved["per_mode"].values()) == n
     png = out / "cue_foam_stop.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and summary["plot"] == str(png)
-    with pytest.raises(DatasetError, match="already exists"):
-        record.main(argv)  # never overwrites a dataset
+    with pytest.raises(DatasetError, match="already exists"):  # never overwrites a dataset
+        record.main(["--task", "foam_stop", "--episodes", str(BATCH), "--batch", str(BATCH),
+                     "--seed", str(SEED), "--out", str(out)])
 
 
 def test_bad_arguments_are_refused(tmp_path, capsys):
