@@ -32,15 +32,15 @@ shows both per-attempt rates), "attempts", "inserted".
 
 Scripted operator (`PlugInsertTeleop`): pushes the leaning top from its high side until it looks
 upright (with probability 0.2 it misjudges a 7-10 deg lean as upright), backs off, lifts, comes
-down on the top, centred over the socket, and keeps pushing the leader down until the plug is seen
+down on the top (4 mm toward the robot of the socket centre, `press_bias`), and keeps pushing the leader down until the plug is seen
 to drop in; the leader's own table is the only limit (`press_floor`), so how far below the plug
 top the hand goes is whatever the servos need for the detent (about 30 mm with the sysID law).
 Pressing a misjudged plug over the socket centre usually rights it before the pins engage; a plug
 that still leans past `upright_tol` when they engage jams, and the operator then lifts, corrects
 the lean and presses again (a second attempt); so does an operator who sees the plug leaning more
 than it would ever accept as upright (`residual_bad`'s top) while pressing. Down the press the hand
-keeps the pads over the socket centre (the same slow correction): pressed, the follower slides
-forward on the plug's top. Replaying the follower's own trajectory never reaches the detent force:
+keeps the pads where they came down (the same slow correction): pressed, the follower slides
+forward on the plug's top, and a person who sees it slide aims the other way. Replaying the follower's own trajectory never reaches the detent force:
 the plug stays out. The operator steers the follower as a person does at a passive leader
 (`PlugInsertTeleop`): the hand aims where the follower should go plus the leader-follower offset
 it has seen (the arm's sag), moves there, then corrects what is left slowly, and accepts a
@@ -56,21 +56,31 @@ the leader 20 mm above its table and the follower slid ~40 mm forward, off the t
 joints reaches its stall torque: the limit is the servos' stiffness against how far down the
 leader can go, not the motors.
 
-Not yet reached under the realistic settings (issue 14; the default operator, camera-like pose
-noise, lean_observation="initial", record_keys(0, 16), 9 s). Why lean_back episodes failed: the
-push overshot. Slowing down only for the lean as seen (a view delay late, then a reaction time),
-the pads (30-50 mm/s, the follower running on past the stopping hand) pushed the plug 5-22 deg past
-upright in both modes. The press does not treat the two sides alike: pressed, the follower slides
-forward (+x) on the top, so it rights a plug leaning toward the robot (lean_forward's overshoot,
-8/8) and tips one leaning away further over (lean_back's: 17-45 deg as the press starts, a retry
-with too little time left): 12/16 (lean_back 4/8). The operator now slows the push for the lean it
-will see once it has reacted (the seen rate over 0.2 s carried on over view delay + reaction):
-14/16 (lean_back 6/8, lean_forward 8/8; record_keys(1, 16): 13/16, lean_back 4/7, lean_forward
-9/9); the failures still overshoot (+9 to +16 deg), or the press slides off a near-upright
-plug's top and tips it forward. Tried
-and dropped: heading the hand for where the pads meet an upright plug's side (the camera-like
-socket pose is off by up to 17 mm: pushes crept for 3-4 s, 13/16) and re-pushing a plug seen past
-upright before descending (the second push takes ~4 s and overshoots again: 11/16). With
+Issue 14 (>= 90 % for the scripted operator under the realistic settings: the default operator,
+camera-like pose noise, lean_observation="initial", 9 s): record_keys(0, 16) 16/16 (lean_back 8/8,
+lean_forward 8/8), record_keys(1, 16) 15/16 (lean_back 6/7, lean_forward 9/9), all on the first
+attempt. Why lean_back episodes failed: the push overshot. Slowing down only for the lean as seen
+(a view delay late, then a reaction time), the pads (30-50 mm/s, the follower running on past the
+stopping hand) pushed the plug 5-22 deg past upright in both modes. The press does not treat the
+two sides alike: pressed, the follower slides forward (+x) on the top, so it rights a plug leaning
+toward the robot (lean_forward's overshoot) and tips one leaning away further over (lean_back's:
+17-45 deg as the press starts, a retry with too little time left): 12/16 on record_keys(0, 16)
+(lean_back 4/8). Slowing the push for the lean it will see once it has reacted (the seen rate over
+0.2 s carried on over view delay + reaction): 14/16 (record_keys(1, 16): 13/16). Starting the
+slowdown at 0.3 rad instead of 0.15 (`push_slow_lean`: it then spans the follower's lag): 16/16,
+14/16 (0.25 and 0.35: 16/16, 14/16; 0.45: 15/16, 13/16, lean_forward 14/17); with the pads
+also coming down 4 mm toward the robot (`press_bias`, the slide seen during the descent; alone: 14/16,
+14/16; 8 mm alone: 14/16, 13/16): 16/16, 15/16. The one failure still overshoots (+8 deg) and the
+press tips it. A plug that went in under the descent itself (the follower never seen to stop, so
+the hand went on down and the follower then slid and tipped the seated plug 18 deg: a success that
+ended leaning, once in record_keys(2024, 12)) is now let go as soon as it is seen to drop in. Tried
+and dropped: heading the hand for where the pads meet an upright plug's side
+(the camera-like socket pose is off by up to 17 mm: pushes crept for 3-4 s, 13/16); re-pushing a
+plug seen past upright before descending (the second push takes ~4 s and overshoots again: 11/16);
+pressing against the seen lean (the aim moved 0.04 or 0.08 m per rad of it the other way:
+14/16 + 13/16, 12/16 + 12/16); pushing higher on the plug (push_height 34 mm: 14/16, 11/16);
+stopping the push for the lean it will see once it has reacted (with the 0.3 rad slowdown: 13/16,
+14/16). With
 `xm_motor` 0/16 within 15 s: every press stalls at the detent's peak (max depth <= 3 mm, 40 N).
 """
 
@@ -146,6 +156,12 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     # near upright the hand creeps at this fraction of the push speed (2.5-4 mm/s: the pads move
     # under 1 mm, 1.5 deg of lean, in the operator's 0.2 s reaction time)
     push_slow: float = 0.1
+    # ... and slows down in proportion to the lean still to right once it is below this (0.3 rad =
+    # 17 deg). At full push speed the follower trails the hand by ~8 mm more than at rest (its
+    # servo lag, ~0.25 s, in the traces), and at the push height 1 deg of lean is ~0.5 mm of pad
+    # travel: a slowdown that starts 0.15 rad (4 mm of travel) from upright leaves the lagging
+    # follower to run on 5-20 deg past it; from 0.3 rad (8 mm) it spans the lag.
+    push_slow_lean: float = 0.3  # rad
     approach_clearance: float = 0.015  # m above the plug's top before coming down on it
     push_height: float = 0.028  # fingertips above the strip while pushing the plug's side [m]
     # m between the pads and the leaning plug where they come down beside it: about twice the
@@ -167,6 +183,12 @@ class PlugInsertTeleopConfig(teleop_lib.TeleopConfig):
     press_patience_s: float = 0.3  # the hand on its table this long without insertion = jammed
     seated_drop: float = 0.008  # fingertips seen this far below the plug's top = it went in [m]
     retreat: float = 0.05  # m
+    # Down the press the follower slides forward (+x) on the plug's top (2-5 mm while it comes
+    # down, more while pressing: the arm's kinematics under the servos' tracking error). A person
+    # who sees the arm slide aims the other way: the pads come down and press this far toward the
+    # robot (socket -x) of the top's centre, the slide seen during the descent, so that they end
+    # over the centre (the top's half width is 12 mm: they still cover it)
+    press_bias: float = 0.004  # m
     # The operator watches the plug itself (not env_state: the policy's camera-like view): the live
     # lean, `view_delay` late, with an eye's error per frame of this std [rad]. People set a line to
     # vertical within about +-2.5 deg (the normal range of the subjective visual vertical,
@@ -277,8 +299,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         upright = PLUG_HALF[0] + PAD_HALF - 0.0005  # pad centre beside an upright plug's side
         clear = side * f_local >= upright + c.side_clearance - c.near_tol
         goal_lift = jnp.concatenate([center + u * side * (upright + c.side_clearance), above[None]])
-        # OVER / DESCEND: above the top's centre, then down onto it
-        goal_over = jnp.concatenate([center, above[None]])
+        # OVER / DESCEND: above the top, press_bias toward the robot of its centre, then down onto it
+        goal_over = jnp.concatenate([center - u * c.press_bias, above[None]])
         goal_up = f.at[2].set(above)  # RETRY: straight up clear of the top
         goal_away = f.at[2].set(above + c.retreat)  # RETREAT: straight up and stay
         goal, axes = self._select(ph, [
@@ -286,8 +308,9 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
             (LIFT, goal_lift, xy + clear * z), (OVER, goal_over, xyz),
             (DESCEND, goal_over, xy), (PRESS, goal_over, xy), (RETRY, goal_up, z),
             (RETREAT, goal_away, z)])
-        # the correction of the seen error (PRESS: the pads kept over the socket centre: pressing
-        # down, the follower slides forward on the plug's top and would tip it over)
+        # the correction of the seen error (PRESS: the pads kept where they came down, press_bias
+        # toward the robot: pressing down, the follower slides forward on the plug's top and would
+        # tip it over)
         err = axes * (goal - f)
         arrived = jnp.linalg.norm(axes * (goal + p["offset"] - ts.tcp)) < 1e-3
         fine = arrived & (jnp.linalg.norm(axes * v) < c.correct_speed)
@@ -305,7 +328,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         # speed) stops 15-25 deg past upright.
         horizon = (p.get("view_delay", 0) + p["reaction_ticks"]) * dt
         coming = side * tilt + jnp.minimum(side * tilt_rate, 0.0) * horizon  # lean left to right
-        speed = p["push_speed"] * jnp.clip(coming / 0.15, c.push_slow, 1.0)
+        speed = p["push_speed"] * jnp.clip(coming / c.push_slow_lean, c.push_slow, 1.0)
         looks_upright = side * tilt <= residual
         # once decided, the hand stops where it holds the pads where they looked upright (anchor,
         # plus the offset) while the reaction time runs: the follower, lagging under the push,
@@ -354,6 +377,8 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
             ((ph == LIFT) & clear & high, OVER),
             ((ph == OVER) & near(goal_over, xy) & high & still, DESCEND),
             ((ph == DESCEND) & reacted, PRESS),
+            # the plug seen to drop in under the descent already: the press sees it and lets go
+            ((ph == DESCEND) & went_in, PRESS),
             ((ph == PRESS) & reacted, RETREAT),
             ((ph == PRESS) & (notice < 0) & (on_table | tipping), RETRY),
             ((ph == RETRY) & high, TO_SIDE),
