@@ -71,7 +71,9 @@ slowdown at 0.3 rad instead of 0.15 (`push_slow_lean`: it then spans the followe
 14/16 (0.25 and 0.35: 16/16, 14/16; 0.45: 15/16, 13/16, lean_forward 14/17); with the pads
 also coming down 4 mm toward the robot (`press_bias`, the slide seen during the descent; alone: 14/16,
 14/16; 8 mm alone: 14/16, 13/16): 16/16, 15/16. The one failure still overshoots (+8 deg) and the
-press tips it. A plug that went in under the descent itself (the follower never seen to stop, so
+press tips it. One success (record_keys(1, 16)'s key 5) ends 8 deg over: after the plug dropped
+in, the follower slid on 5-20 mm (+x) through the reaction time and the lift and knocked the
+seated plug (the metric counts the insertion; ending upright too: 16/16, 14/16). A plug that went in under the descent itself (the follower never seen to stop, so
 the hand went on down and the follower then slid and tipped the seated plug 18 deg: a success that
 ended leaning, once in record_keys(2024, 12)) is now let go as soon as it is seen to drop in. Tried
 and dropped: heading the hand for where the pads meet an upright plug's side
