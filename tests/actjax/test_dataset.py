@@ -426,20 +426,21 @@ def test_arrays_must_match_episode_json_and_meta(foam_copy):
     ds = foam_copy()
     ep0, ep1, ep2 = (ds / "episodes" / f"{i:06d}" for i in range(3))
     marker = json.loads((ep0 / "episode.json").read_text())
-    (ep0 / "episode.json").write_text(json.dumps({**marker, "length": 600}))
+    t = marker["length"]  # the shipped episodes all have one length
+    (ep0 / "episode.json").write_text(json.dumps({**marker, "length": 2 * t}))
     store = EpisodeStore.open(ds)
-    with pytest.raises(DatasetError, match=r"episode 0 .*follower_qpos has 300 rows but episode.json says 600"):
+    with pytest.raises(DatasetError, match=rf"episode 0 .*follower_qpos has {t} rows but episode.json says {2 * t}"):
         store.read_lowdim(0)
     leader = store.read_lowdim(1)["leader_qpos"]
-    _rewrite(ep1 / "leader_qpos", leader[:150])  # leader shorter than the follower
-    with pytest.raises(DatasetError, match=r"episode 1 .*leader_qpos has 150 rows but episode.json says 300"):
+    _rewrite(ep1 / "leader_qpos", leader[: t // 2])  # leader shorter than the follower
+    with pytest.raises(DatasetError, match=rf"episode 1 .*leader_qpos has {t // 2} rows but episode.json says {t}"):
         EpisodeStore.open(ds).read_lowdim(1)
     effort = store.read_lowdim(2)["follower_effort"]
     _rewrite(ep2 / "follower_effort", effort[:, :6])  # a wrong array width
-    with pytest.raises(DatasetError, match=r"follower_effort is float32 \(300, 6\), but meta.json says float32 \(T, 7\)"):
+    with pytest.raises(DatasetError, match=rf"follower_effort is float32 \({t}, 6\), but meta.json says float32 \(T, 7\)"):
         EpisodeStore.open(ds).read_lowdim(2)
     _rewrite(ep2 / "follower_effort", effort.astype(np.float64))
-    with pytest.raises(DatasetError, match=r"follower_effort is float64 \(300, 7\)"):
+    with pytest.raises(DatasetError, match=rf"follower_effort is float64 \({t}, 7\)"):
         EpisodeStore.open(ds).read_lowdim(2)
     _rewrite(ep2 / "follower_effort", effort)
     shutil.rmtree(ep2 / "env_state")
