@@ -51,18 +51,22 @@ def test_scripted_operator_retreats_or_collapses(demos):
 
 
 def test_effort_differs_stiff_vs_soft_at_contact(demos):
-    """200 ms after the pads touch the cap, the locked bottle has raised the follower's effort
-    (and lag) well above what the vented one does: the cue the *_tau variants can read."""
+    """400 ms after the pads touch the cap, the locked bottle has raised the follower's effort
+    (and lag) well above what the vented one does: the cue the *_tau variants can read. (400 ms:
+    the varied operator presses at 0.75-1.25x the base speed, and at 200 ms the slowest stiff press
+    had raised the effort no more than a soft one; the operator keeps pressing past 400 ms, its
+    reaction plus view delay.)"""
     d = demos(NAME)
     task, traj, modes = d["task"], d["traj"], d["modes"]
     force = traj["force"]
     touch = np.argmax(force > 0.05, axis=1)  # first contact step per episode
-    lag = int(0.2 / task.config.ctrl_dt)
+    lag = int(0.4 / task.config.ctrl_dt)
     rise = []
     for i in range(len(modes)):
         t0 = touch[i]
         before = traj["follower_effort"][i, max(t0 - 5, 0):t0, 1:3].mean(0)  # shoulder, elbow
         rise.append(np.abs(traj["follower_effort"][i, t0 + lag, 1:3] - before).sum())
     rise = np.array(rise)
-    # separable by a threshold, with margin (measured: stiff 2.2-3.3, soft 0.8-1.4 N*m)
+    # separable by a threshold, with margin (measured on these 12 demos under the defaults:
+    # stiff 1.8-4.1, soft 0.9-1.3 N*m at 400 ms; at 200 ms stiff 0.8-2.2, soft 0.5-0.8)
     assert rise[modes == STIFF].min() > 1.3 * rise[modes == SOFT].max(), (rise, modes)

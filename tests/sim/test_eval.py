@@ -194,12 +194,16 @@ def test_in_scan_temporal_ensembling_equals_runtime(policy_eval):
 
 @pytest.mark.slow
 def test_foam_force_proxy_sees_the_contact(demos, task_runs):
-    """Fₓ in the TCP frame (tool axis) is ~0 in free space and positive when pressing the foam."""
+    """Fₓ in the TCP frame (tool axis) is positive when pressing the foam, in every episode, and
+    well above the same arm held still in free space. (Not ~0 there: the motor model's joint
+    friction holds part of the weight, so a still arm reads the friction band; after rising to
+    HOME it reads -11.5 N in every episode. sim.eval compares like with like: policy and demo Fₓ
+    both at rest on the foam after a descent.)"""
     tel, const = demos("foam_stop")["traj"], task_runs("foam_stop").constant_traj
-    fx_tel = ee_force_x(tel["follower_qpos"], tel["follower_effort"])
-    fx_const = ee_force_x(const["follower_qpos"], const["follower_effort"])
-    end_tel, end_const = fx_tel[:, -50:].mean(), np.abs(fx_const[:, -50:]).mean()
-    assert end_tel > 0.3 and end_tel > 3 * end_const, (end_tel, end_const)
+    fx_tel = ee_force_x(tel["follower_qpos"], tel["follower_effort"])[:, -50:].mean(1)
+    fx_const = ee_force_x(const["follower_qpos"], const["follower_effort"])[:, -50:].mean(1)
+    # measured on the 12 demos: pressing +4.1 ... +10.2 N, held at HOME -11.4 ... -11.6 N
+    assert fx_tel.min() > 0.3 and fx_tel.min() > fx_const.max() + 3.0, (fx_tel, fx_const)
 
 
 def test_checkpoint_of_a_camera_the_scene_lacks_is_refused(tmp_path):

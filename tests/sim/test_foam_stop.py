@@ -56,7 +56,10 @@ def test_effort_registers_the_contact_at_every_height(demos):
         w = episode_wrench(traj["follower_qpos"][i, idx], traj["follower_effort"][i, idx],
                            model=task.mj_model)
         hover, rest = w[:6, 2].mean(), w[6:, 2].mean()
-        # measured (120 demos): hover -0.7 +- 0.5 N, rest -4 ... -15 N (true foam force 5-13 N;
-        # joint friction holds part of the load, which the quasi-static proxy cannot see)
-        assert abs(hover) < 3.0, (i, modes[i], hover)
+        # measured on these 12 demos under the defaults (the motor model's joint friction): hover
+        # -3.1 ... +1.8 N, rest -4.5 ... -9.7 N (true foam force 6.5-10.3 N). Friction holds part
+        # of the arm's weight, in either direction depending on how it came to rest, which the
+        # quasi-static proxy reads as force: hence the hover band (under the sysID law without
+        # friction it was -0.7 +- 0.5 N); the contact itself stands 5.9 N or more above it
+        assert abs(hover) < 5.0, (i, modes[i], hover)
         assert rest - hover < -2.5, (i, modes[i], hover, rest, d["metrics"]["force"][i])
