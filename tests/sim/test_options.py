@@ -88,19 +88,25 @@ def test_the_defaults_are_the_realistic_settings():
 
 # ---------------------------------------------------------------------- camera-like env_state
 @pytest.mark.parametrize("name", sorted(TASKS))
-def test_pose_noise_has_its_std_and_exact_pose_turns_it_off(name, resets):
+def test_exact_pose_gives_the_true_pose(name, resets):
     _, exact = resets(name)  # EXACT_POSE resets (the session's, compiled once)
     assert "pose_error" not in exact.info
     pose = np.asarray(exact.obs["env_state"])[:, :3]
-    truth = np.asarray(exact.info["pose"])
-    np.testing.assert_array_equal(pose, truth)  # EXACT_POSE: the exact pose
+    np.testing.assert_array_equal(pose, np.asarray(exact.info["pose"]))  # EXACT_POSE: the exact pose
+
+
+def test_pose_noise_has_its_std_and_leaves_the_world_as_it_was(resets):
+    """The camera-like error is ContactTask's own code (base.py), the same for every task: one
+    task's reset checks it (each task's reset compiles for 10-20 s on the CI machine)."""
+    name = "foam_stop"
+    _, exact = resets(name)
     std = TASKS[name].default_config().pose_noise_episode
     noisy = _resets(make(name, pose_noise_step=(0.0, 0.0)))  # the per-episode term alone
     err = np.asarray(noisy.obs["env_state"])[:, :3] - np.asarray(noisy.info["pose"])
     np.testing.assert_allclose(err.std(0), [std[0], std[0], std[1]], rtol=0.15)
     np.testing.assert_allclose(err, np.asarray(noisy.info["pose_error"])[:, :3], atol=1e-6)
     # the noise key is folded out of the reset key: the world itself is the same
-    np.testing.assert_array_equal(np.asarray(noisy.info["pose"]), truth)
+    np.testing.assert_array_equal(np.asarray(noisy.info["pose"]), np.asarray(exact.info["pose"]))
 
 
 def test_plug_lean_is_the_initial_estimate_and_live_is_an_option():
