@@ -29,9 +29,8 @@ class ScriptedController:
     """The task's scripted teleoperator in the loop: its leader commands are the actions. It needs
     each episode's reset state, so it provides `init_from_states`."""
 
-    def __init__(self, task, seed: int = 0, teleop=None):
-        """`teleop`: the operator (default `task.make_teleop()`, e.g. one with HUMAN_VARIATION)."""
-        self.teleop = task.make_teleop() if teleop is None else teleop
+    def __init__(self, task, seed: int = 0):
+        self.teleop = task.make_teleop()
         self.seed = seed
 
     def init(self, batch_size: int):
@@ -69,8 +68,8 @@ class TeleopOrReplay:
     and replays them. The operator steps either way (its state, e.g. the phase, stays traceable).
     The carry is (operator state, step)."""
 
-    def __init__(self, task, seed: int = 0, teleop=None):
-        self.scripted = ScriptedController(task, seed, teleop)
+    def __init__(self, task, seed: int = 0):
+        self.scripted = ScriptedController(task, seed)
         self.replay = ReplayController()
 
     @property

@@ -79,14 +79,13 @@ class RecordError(UserError, ValueError):
 class DemoRunner:
     """Batched, compiled scripted-teleop / replay rollouts of one task (fixed batch size)."""
 
-    def __init__(self, task, batch: int = 16, chunk: int = CHUNK, world: bool = False, teleop=None):
-        """`world`: also trace each world's full qpos and model fields (what sim.render needs);
-        `teleop`: the operator (default the task's, `task.make_teleop()`)."""
+    def __init__(self, task, batch: int = 16, chunk: int = CHUNK, world: bool = False):
+        """`world`: also trace each world's full qpos and model fields (what sim.render needs)."""
         if task.episode_steps % chunk:
             raise ValueError(f"episode of {task.episode_steps} steps is not a multiple of the "
                              f"chunk ({chunk}); pick episode_seconds or chunk to divide evenly")
         self.task, self.batch, self.chunk = task, batch, chunk
-        self.controller = TeleopOrReplay(task, teleop=teleop)
+        self.controller = TeleopOrReplay(task)
         self.teleop = self.controller.teleop
         traces = dict(DEMO_TRACES)
         if world:
@@ -139,18 +138,16 @@ class DemoRunner:
         return traj, metrics, modes
 
 
-def get_demo_runner(task_name, batch: int, chunk: int = CHUNK, world: bool = False,
-                    teleop=None) -> DemoRunner:
+def get_demo_runner(task_name, batch: int, chunk: int = CHUNK, world: bool = False) -> DemoRunner:
     """Shared compiled runners (tests and the CLI reuse one per task and batch size). `task_name`:
-    a registered name (default config), or a task object (e.g. sim.experiment's swept physics);
-    `teleop` an operator of that task object (default its own)."""
-    return _demo_runner(task_name, batch, chunk, world, teleop)  # one cache key however called
+    a registered name (default config), or a task object (e.g. sim.experiment's swept physics)."""
+    return _demo_runner(task_name, batch, chunk, world)  # one cache key however called
 
 
 @functools.lru_cache(maxsize=8)
-def _demo_runner(task_name, batch: int, chunk: int, world: bool, teleop) -> DemoRunner:
+def _demo_runner(task_name, batch: int, chunk: int, world: bool) -> DemoRunner:
     task = make(task_name) if isinstance(task_name, str) else task_name
-    return DemoRunner(task, batch=batch, chunk=chunk, world=world, teleop=teleop)
+    return DemoRunner(task, batch=batch, chunk=chunk, world=world)
 
 
 _SOURCE = "sim.record scripted teleop (MJX); task config "  # DatasetMeta.source, then the JSON

@@ -25,7 +25,7 @@ STIFF, SOFT = 0, 1
 
 @dataclasses.dataclass(frozen=True)
 class BottlePressConfig(base.TaskConfig):
-    # s: with the motor-model servos and the varied operators (sim.tasks.teleop.HUMAN_VARIATION)
+    # s: with the motor-model servos and the varied operators (sim.tasks.teleop.TeleopConfig)
     # the follower needs ~1.5 s from the end of the approach to the cap (coming to rest at the
     # hover, then ~20 mm of leader travel before it moves) and lifts off ~40 mm behind the leader
     episode_seconds: float = 6.0
@@ -91,13 +91,9 @@ class BottlePressTeleop(teleop.ScriptedTeleop):
                            jnp.float32(tc.top + c.approach_clearance)])
         up = jnp.array([0.0, 0.0, 1.0], jnp.float32)
         ph = ts.phase
-        seen = ts.follower_hist[-3:].mean(0)  # a glance, not one encoder sample
-
-        # the press begins once the hover has lasted the pause and the follower is seen at rest
-        begin = ((ph == self.PRESS) & (ts.watch_tick < 0)
-                 & (ts.tick - ts.phase_tick >= p["pause_ticks"]) & self.follower_at_rest(ts))
-        ts = self.start_watch(ts, begin)
-        pressing = (ph == self.PRESS) & (ts.watch_tick >= 0)
+        seen = self.follower_seen(ts)
+        # the press begins after the hover, with the follower at rest
+        ts, pressing, react = self.hover_then_watch(ts, self.PRESS, p["pause_ticks"])
 
         tcp_approach = teleop.move_toward(ts.tcp, above, p["move_speed"] * dt)
         tcp_press = ts.tcp - up * jnp.where(pressing, p["descend_speed"] * dt, 0.0)
@@ -106,8 +102,6 @@ class BottlePressTeleop(teleop.ScriptedTeleop):
         tcp = jnp.select([ph == self.APPROACH, ph == self.PRESS, ph == self.HOLD],
                          [tcp_approach, tcp_press, ts.tcp], tcp_retreat)
 
-        watched, react = self.watch_own_descent(ts)
-        ts = jax.tree.map(lambda a, b: jnp.where(pressing, a, b), watched, ts)
         ts = ts.replace(tcp=tcp)
         reached = (ph == self.APPROACH) & (jnp.linalg.norm(tcp_approach - above) < 1e-4)
         ts = self.enter(ts, reached, self.PRESS)

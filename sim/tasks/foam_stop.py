@@ -22,7 +22,7 @@ from sim.tasks import base, teleop
 
 @dataclasses.dataclass(frozen=True)
 class FoamStopConfig(base.TaskConfig):
-    # s: the slowest varied operator (sim.tasks.teleop.HUMAN_VARIATION's speed factor 0.75: 15
+    # s: the slowest varied operator (sim.tasks.teleop.TeleopConfig's speed factor 0.75: 15
     # mm/s descent) on the 4 cm block needs ~7.5 s with the sysid_p servos, whose follower hangs
     # only ~10 mm below the hovering leader (32 mm with xm_motor), so the leader travels ~80 mm:
     # approach <= 1.5 s, the follower coming to rest at the hover ~0.6 s, the descent ~5.3 s,
@@ -82,26 +82,18 @@ class FoamStopTeleop(teleop.ScriptedTeleop):
         above = jnp.stack([obs["env_state"][0], obs["env_state"][1], jnp.float32(z_above)])
         down = jnp.array([0.0, 0.0, 1.0], jnp.float32)
         ph = ts.phase
-
-        # the descent begins once the hover has lasted the pause and the follower is seen at rest
-        # (the soft servos let it sink on after the leader stopped: a slowdown judged while it
-        # still sinks would be none)
-        begin = ((ph == self.DESCEND) & (ts.watch_tick < 0)
-                 & (ts.tick - ts.phase_tick >= p["pause_ticks"]) & self.follower_at_rest(ts))
-        ts = self.start_watch(ts, begin)
-        descending = (ph == self.DESCEND) & (ts.watch_tick >= 0)
+        # the descent begins after the hover, with the follower at rest
+        ts, descending, react = self.hover_then_watch(ts, self.DESCEND, p["pause_ticks"])
 
         tcp_approach = teleop.move_toward(ts.tcp, above, p["move_speed"] * dt)
         tcp_descend = ts.tcp - down * jnp.where(descending, p["descend_speed"] * dt, 0.0)
-        seen_z = ts.follower_hist[-3:, 2].mean()  # a glance, not one encoder sample
+        seen_z = self.follower_seen(ts)[2]
         dz = jnp.clip(c.settle_gain * (ts.anchor[2] - p["press_depth"] - seen_z),
                       -c.settle_speed * dt, c.settle_speed * dt)
         tcp_settle = ts.tcp + down * dz
         tcp = jnp.where(ph == self.APPROACH, tcp_approach,
                         jnp.where(ph == self.DESCEND, tcp_descend, tcp_settle))
 
-        watched, react = self.watch_own_descent(ts)
-        ts = jax.tree.map(lambda a, b: jnp.where(descending, a, b), watched, ts)
         ts = ts.replace(tcp=tcp)
         reached = (ph == self.APPROACH) & (jnp.linalg.norm(tcp_approach - above) < 1e-4)
         ts = self.enter(ts, reached, self.DESCEND)

@@ -10,10 +10,11 @@ any lag under contact, and the effort cue, come from the physics.
 
 Task scripts live next to their task (e.g. `sim/tasks/foam_stop.py`), subclass `ScriptedTeleop`,
 implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...) and are named by
-their task's `teleop_class`. Helpers: `follower_tcp`, `follower_velocity`, `watch_descent`,
-`follower_at_rest`, `lift_until_seen`, `start_watch` + `watch_own_descent` (a stall judged by the follower's own
-descent, not by a ratio to the leader's speed: it holds whatever the servo law's lag and sag),
-`enter`, `move_toward`.
+their task's `teleop_class`. Helpers: `follower_tcp`, `follower_velocity`, `follower_seen`,
+`follower_at_rest`, `watch_descent`, `start_watch` + `watch_own_descent` (a stall judged by the
+follower's own descent, not by a ratio to the leader's speed: it holds whatever the servo law's
+lag and sag), `hover_then_watch` (both, after a hover), `lift_until_seen`, `enter`,
+`move_toward`.
 
 Operator variation (on by default, at the documented values of TeleopConfig; `EXACT_OPERATOR`
 turns it off for comparison, `task.make_teleop(**EXACT_OPERATOR)`): per-episode scale factors on
@@ -230,6 +231,11 @@ class ScriptedTeleop:
         return ts.replace(armed=jnp.where(cond, False, ts.armed),
                           notice_tick=jnp.where(cond, -1, ts.notice_tick))
 
+    def follower_seen(self, ts: TeleopState) -> jax.Array:
+        """Where the follower's TCP is seen now: a glance, the last three samples of the view, not
+        one encoder sample."""
+        return ts.follower_hist[-3:].mean(0)
+
     def follower_at_rest(self, ts: TeleopState) -> jax.Array:
         """The follower is seen at rest (speed over the window below `rest_speed`)."""
         return jnp.linalg.norm(self.follower_velocity(ts)) < self.config.rest_speed
@@ -237,17 +243,15 @@ class ScriptedTeleop:
     def lift_until_seen(self, ts: TeleopState, z_min, speed) -> jax.Array:
         """The leader's TCP target raised by `speed` * dt where the follower is seen below height
         `z_min` (a glance), else where it is: pull up until the follower is seen high enough."""
-        low = ts.follower_hist[-3:, 2].mean() < z_min
+        low = self.follower_seen(ts)[2] < z_min
         return ts.tcp.at[2].add(jnp.where(low, speed * self.dt, 0.0))
 
     def start_watch(self, ts: TeleopState, cond) -> TeleopState:
         """Where `cond` holds: a descent begins now; `watch_own_descent` judges it from the
-        follower's position now (a glance: the last three samples of the view)."""
-        seen = ts.follower_hist[-3:].mean(0)
-        return ts.replace(watch_tick=jnp.where(cond, ts.tick, ts.watch_tick),
-                          watch_pos=jnp.where(cond, seen, ts.watch_pos),
-                          armed=jnp.where(cond, False, ts.armed),
-                          notice_tick=jnp.where(cond, -1, ts.notice_tick))
+        follower's position now (`follower_seen`)."""
+        return self.reset_watch(ts, cond).replace(
+            watch_tick=jnp.where(cond, ts.tick, ts.watch_tick),
+            watch_pos=jnp.where(cond, self.follower_seen(ts), ts.watch_pos))
 
     def watch_own_descent(self, ts: TeleopState) -> tuple[TeleopState, jax.Array]:
         """Stall detector of a descent begun by `start_watch`, judged by the follower alone, as a
@@ -257,7 +261,7 @@ class ScriptedTeleop:
         was seen then. Returns the state and whether the operator reacts now (stall seen +
         reaction time passed), as `watch_descent`."""
         c = self.config
-        seen = ts.follower_hist[-3:].mean(0)
+        seen = self.follower_seen(ts)
         arm_now = (ts.watch_tick >= 0) & ~ts.armed & (ts.watch_pos[2] - seen[2] >= c.arm_drop)
         watch_tick = jnp.where(arm_now, ts.tick, ts.watch_tick)
         watch_pos = jnp.where(arm_now, seen, ts.watch_pos)
@@ -270,8 +274,21 @@ class ScriptedTeleop:
         notice = jnp.where(first, ts.tick, ts.notice_tick)
         # the reaction time runs from the event: seen `view_delay` late, that much of it has
         # passed when the stall is seen (event to response: max(reaction, view delay), the 150-250
-        # ms of a human's visual reaction with HUMAN_VARIATION, not their sum)
+        # ms of a human's visual reaction at TeleopConfig's defaults, not their sum)
         wait = ts.params["reaction_ticks"] - ts.params.get("view_delay", 0)
         react = (notice >= 0) & (ts.tick - notice >= wait)
         return ts.replace(armed=armed, notice_tick=notice, watch_tick=watch_tick,
                           watch_pos=watch_pos, anchor=jnp.where(first, seen, ts.anchor)), react
+
+    def hover_then_watch(self, ts: TeleopState, phase: int, pause_ticks):
+        """A descent watched by `watch_own_descent` that begins once the script has been in `phase`
+        for `pause_ticks` and the follower is seen at rest (the soft servos let it sink on after
+        the leader stopped: a slowdown judged while it still sinks would be none). Returns the
+        state, whether the descent is on (the leader may move down), and whether the operator
+        reacts to a stall now."""
+        begin = ((ts.phase == phase) & (ts.watch_tick < 0)
+                 & (ts.tick - ts.phase_tick >= pause_ticks) & self.follower_at_rest(ts))
+        ts = self.start_watch(ts, begin)
+        on = (ts.phase == phase) & (ts.watch_tick >= 0)
+        watched, react = self.watch_own_descent(ts)
+        return jax.tree.map(lambda a, b: jnp.where(on, a, b), watched, ts), on, react
