@@ -9,10 +9,10 @@ the system-identified ALOHA follower gains [N*m/rad] and torque limits [N*m] (Mu
 aloha.xml, BSD-3-Clause); the gripper values follow its finger servo (2000 N/m) mapped through the
 0.025625 m/rad finger coupling.
 
-``"xm_motor"`` (`MotorServoConfig`, `TaskConfig.servo`'s default; plug_insert keeps `sysid_p`, see its config): the X-series position
-controller as the ROBOTIS e-manual writes it, driving a DC motor model of the XM540-W270 /
-XM430-W350, so that stall torque, no-load speed, stiffness and Present Current all follow from the
-datasheet figures:
+``"xm_motor"`` (`MotorServoConfig`, `TaskConfig.servo`'s default; plug_insert keeps `sysid_p`,
+see its config): the X-series position controller as the ROBOTIS e-manual writes it, driving a DC
+motor model of the XM540-W270 / XM430-W350, so that stall torque, no-load speed, stiffness and
+Present Current all follow from the datasheet figures:
 
 * Goal and Present Position in pulses (4096 per revolution); Position P Gain in firmware units,
   K_P = P / 128, output in PWM units (885 = 100 %), clipped at PWM Limit;
