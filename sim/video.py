@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-import av
 import numpy as np
 
 from sim.render import HostRenderer
@@ -25,6 +24,10 @@ VIDEO_SIZE = (240, 320)
 
 def write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     """Encode (H, W, 3) uint8 RGB frames (all one size) as H.264 in an MP4."""
+    # imported here, not at the top: PyAV is only needed for videos, and a GPU lease without its
+    # 36 MB wheel still runs every evaluation (sim.eval imports this module)
+    import av
+
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as container:
         stream = None
