@@ -419,8 +419,11 @@ def versions() -> dict[str, str]:
 
 
 def commit() -> str:
-    """The code's commit (with "+dirty" for uncommitted changes), from git, else $ACTJAX_COMMIT
-    (a machine that got a copy of the tree without .git, e.g. the GPU device machine)."""
+    """The code's commit: $ACTJAX_COMMIT where set (a machine that got a copy of the tree, e.g. the
+    GPU device machine, whose copied .git may name an older HEAD), else git's HEAD with "+dirty"
+    for uncommitted changes to the code."""
+    if os.environ.get("ACTJAX_COMMIT"):
+        return os.environ["ACTJAX_COMMIT"]
     repo = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
@@ -432,7 +435,7 @@ def commit() -> str:
             return head.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.TimeoutExpired):
         pass
-    return os.environ.get("ACTJAX_COMMIT", "unknown (no git here; set ACTJAX_COMMIT)")
+    return "unknown (no git here; set ACTJAX_COMMIT)"
 
 
 def provenance() -> dict:
