@@ -416,29 +416,38 @@ def pyplot():
 
 
 def bar_chart(rows: Sequence[Row], path: str | Path, metric: str = "success") -> Path:
-    """Grouped bars: one group per (task, mode), one bar per variant, Wilson error bars."""
+    """One panel per task (two columns), one group of bars per hidden mode, one bar per variant,
+    Wilson error bars: a study of four tasks stays readable at page width."""
     plt = pyplot()
     rows = [r for r in rows if r.metric == metric]
     if not rows:
         raise ValueError(f"no rows with metric {metric!r} to plot")
-    groups = list(dict.fromkeys((r.task, r.mode) for r in rows))
+    tasks = list(dict.fromkeys(r.task for r in rows))
     variants = list(dict.fromkeys(r.variant for r in rows))
     by = {(r.task, r.mode, r.variant): r for r in rows}
     width = 0.8 / len(variants)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(groups) * max(1, len(variants)) * 0.5), 4))
-    x = np.arange(len(groups))
-    for i, v in enumerate(variants):
-        rs = [by.get((t, m, v)) for t, m in groups]
-        rate = np.array([r.rate if r else np.nan for r in rs]) * 100
-        lo = np.array([r.rate - r.lo if r else 0 for r in rs]) * 100
-        hi = np.array([r.hi - r.rate if r else 0 for r in rs]) * 100
-        ax.bar(x + (i - (len(variants) - 1) / 2) * width, rate, width, yerr=[lo, hi], capsize=3,
-               label=v)
-    ax.set_xticks(x, [f"{t}\n{m}" for t, m in groups], fontsize=8)
-    ax.set_ylabel(f"{metric} rate [%]")
-    ax.set_ylim(0, 105)
-    ax.set_title("Success rate, Wilson 95 % intervals")
-    ax.legend(fontsize=8)
+    cols = min(2, len(tasks))
+    lines = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(lines, cols, figsize=(6.4 * cols, 3.4 * lines), squeeze=False)
+    for ax, task in zip(axes.flat, tasks, strict=False):
+        modes = list(dict.fromkeys(r.mode for r in rows if r.task == task))
+        x = np.arange(len(modes))
+        for i, v in enumerate(variants):
+            rs = [by.get((task, m, v)) for m in modes]
+            rate = np.array([r.rate if r else np.nan for r in rs]) * 100
+            lo = np.array([r.rate - r.lo if r else 0 for r in rs]) * 100
+            hi = np.array([r.hi - r.rate if r else 0 for r in rs]) * 100
+            ax.bar(x + (i - (len(variants) - 1) / 2) * width, rate, width, yerr=[lo, hi],
+                   capsize=3, label=v)
+        ax.set_xticks(x, modes, fontsize=9)
+        ax.set_ylabel(f"{metric} rate [%]")
+        ax.set_ylim(0, 105)
+        ax.set_title(task)
+        ax.grid(axis="y", alpha=0.3)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=8, ncols=len(variants))
+    fig.suptitle("Success rate, Wilson 95 % intervals")
     return _save(plt, fig, path)
 
 
