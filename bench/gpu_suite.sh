@@ -37,7 +37,7 @@
 #     bash bench/gpu_suite.sh study --out results/study --seeds 0 1 2 --episodes-per-mode 200 \
 #       --whole-tasks --chunk-minutes 8.5
 # Needs two git-ignored wheel folders in the repo root, carried to the device machine:
-#   .wheels      mujoco, mujoco-mjx, tyro (../shared/device/fetch-wheels.sh makes it)
+#   .wheels      mujoco, mujoco-mjx, tyro at this checkout's installed versions (bench/fetch_device_wheels.sh)
 #   .wheels_ref  lerobot 0.6.1 and the packages its ACT import needs besides the image's torch,
 #                torchvision and numpy (bench/reference_lerobot.py); make it with
 #     d=.wheels_ref; python3 -m pip download -q --python-version 3.12 --only-binary=:all: \
