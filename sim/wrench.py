@@ -41,8 +41,9 @@ def _check(qpos, effort, where: str):
 def _world_wrench(m: mujoco.MjModel, qpos: np.ndarray, effort: np.ndarray,
                   subtract_gravity: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The formula, per step: (T, 6) wrench proxy in the world frame and (T, 3, 3) TCP site
-    orientations, float64. The joint vector is built in numpy (no per-step jax calls: thousands of
-    episodes go through here)."""
+    orientations, float64. Only the kinematics loop over steps (C MuJoCo, no per-step jax calls);
+    the pseudo-inverses are one batched call: a 6 x 6 pinv per step in a Python loop was 70 % of
+    the time, and a study's evaluation sends millions of steps through here."""
     rb = robot_lib.Robot.from_model(m)
     full = np.tile(m.qpos0, (len(qpos), 1))
     full[:, rb.qpos_adr] = qpos
@@ -50,16 +51,18 @@ def _world_wrench(m: mujoco.MjModel, qpos: np.ndarray, effort: np.ndarray,
     cols = rb.arm_dof_adr
     d = mujoco.MjData(m)
     jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    wrench, rot = np.empty((len(qpos), 6)), np.empty((len(qpos), 3, 3))
+    jac_t, tau = np.empty((len(qpos), 6, 6)), effort[:, :6].copy()
+    rot = np.empty((len(qpos), 3, 3))
     for t in range(len(qpos)):
         d.qpos[:] = full[t]
         d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)
         mujoco.mj_jacSite(m, d, jacp, jacr, rb.tcp_site)
-        jac_t = np.vstack([jacp[:, cols], jacr[:, cols]]).T
-        tau = effort[t, :6] - (d.qfrc_bias[cols] if subtract_gravity else 0.0)
-        wrench[t] = np.linalg.pinv(jac_t) @ tau
+        jac_t[t, :, :3], jac_t[t, :, 3:] = jacp[:, cols].T, jacr[:, cols].T
+        if subtract_gravity:
+            tau[t] -= d.qfrc_bias[cols]
         rot[t] = d.site_xmat[rb.tcp_site].reshape(3, 3)
+    wrench = np.einsum("tij,tj->ti", np.linalg.pinv(jac_t), tau)
     return wrench, rot
 
 
@@ -80,11 +83,13 @@ def ee_force_x(qpos, effort, model: mujoco.MjModel | None = None) -> np.ndarray:
     pressing on an object gives Fₓ > 0. Demonstrations and rollouts both go through this function,
     so their curves are comparable. qpos/effort: (T, 7) -> (T,), or (N, T, 7) -> (N, T)."""
     m = robot_lib.load_model() if model is None else model
-    if np.ndim(qpos) == 3:
-        return np.stack([ee_force_x(q, e, m) for q, e in zip(qpos, effort, strict=True)])
+    if np.ndim(qpos) == 3:  # one pass over all N x T steps (the batched pinv amortises best)
+        n, t = np.shape(qpos)[:2]
+        return ee_force_x(np.reshape(qpos, (n * t, -1)), np.reshape(effort, (n * t, -1)),
+                          m).reshape(n, t)
     qpos, effort = _check(qpos, effort, "ee_force_x")
     wrench, rot = _world_wrench(m, qpos, effort)
-    return np.array([rot[t][:, 0] @ wrench[t, :3] for t in range(len(qpos))], np.float32)
+    return np.einsum("ti,ti->t", rot[:, :, 0], wrench[:, :3]).astype(np.float32)
 
 
 def demo_force_x(dataset_path: str | Path) -> dict[str, list[np.ndarray]]:
