@@ -18,7 +18,7 @@ import json
 import logging
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +43,18 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir).absolute() / CHECKPOINT_DIR
 
 
-def make_manager(run_dir: str | Path, keep: int = 3, *, read_only: bool = False) -> ocp.CheckpointManager:
-    """Keeps the `keep` latest steps plus the best-validation one (metric "val_loss", lower is better)."""
-    policy = ocp.checkpoint_managers.AnyPreservationPolicy([
+def make_manager(run_dir: str | Path, keep: int = 3, *, keep_steps: Sequence[int] = (),
+                 read_only: bool = False) -> ocp.CheckpointManager:
+    """Keeps the `keep` latest steps plus the best-validation one (metric "val_loss", lower is
+    better) plus every step of `keep_steps`."""
+    policies = [
         ocp.checkpoint_managers.LatestN(keep),
         ocp.checkpoint_managers.BestN(get_metric_fn=lambda m: m["val_loss"], reverse=True, n=1,
                                       keep_checkpoints_without_metrics=False),
-    ])
+    ]
+    if keep_steps:
+        policies.append(ocp.checkpoint_managers.CustomSteps([int(s) for s in keep_steps]))
+    policy = ocp.checkpoint_managers.AnyPreservationPolicy(policies)
     # the options warn about read_only on construction, the manager on opening the directory
     with _quiet_read_only_notices():
         options = ocp.CheckpointManagerOptions(

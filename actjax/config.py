@@ -342,9 +342,14 @@ class TrainConfig:
     val_every: int = 1000
     ckpt_every: int = 5000
     keep_checkpoints: int = 3
+    # Steps whose checkpoints are saved and never pruned (besides the latest keep_checkpoints and
+    # the best-validation one): the steps a study evaluates (sim.experiment --eval-steps).
+    keep_steps: tuple[int, ...] = ()
 
     def __post_init__(self):
         _check_positive(self, "batch_size steps log_every val_every ckpt_every keep_checkpoints")
+        if any(s < 1 for s in self.keep_steps):
+            raise ValueError(f"train.keep_steps must be steps >= 1 (got {list(self.keep_steps)})")
         if self.lr <= 0 or self.lr_backbone < 0:
             raise ValueError(f"train.lr must be > 0 and train.lr_backbone >= 0 (got {self.lr}, {self.lr_backbone})")
         if self.weight_decay < 0 or self.kl_weight < 0:

@@ -288,7 +288,7 @@ def train_runs(configs: list[Config], run_dirs: list[Path], opts: RunOptions = R
     for r in runs:
         r.log.truncate_after(start)
         r.saved_step = start
-        r.manager = checkpoint.make_manager(r.run_dir, tc.keep_checkpoints)
+        r.manager = checkpoint.make_manager(r.run_dir, tc.keep_checkpoints, keep_steps=tc.keep_steps)
         r.assets = checkpoint.make_assets(r.config, r.norm_stats, store.meta.to_json())
     if stacked:
         state = jax.device_put(stack_runs(states), on_runs)
@@ -359,7 +359,7 @@ def train_runs(configs: list[Config], run_dirs: list[Path], opts: RunOptions = R
                             runs[r].log.write({"split": "val", "step": done, **val})
                     new_best = [v is not None and (run.best is None or v < run.best["val_loss"])
                                 for run, v in zip(runs, val_losses, strict=True)]
-                    scheduled = done % tc.ckpt_every == 0 or done == tc.steps
+                    scheduled = done % tc.ckpt_every == 0 or done == tc.steps or done in tc.keep_steps
                     if which := [r for r in everyone if scheduled or new_best[r]]:
                         save(done, which, val_losses)
                         for r in which:
@@ -482,7 +482,7 @@ def _restore(run_dir: Path, config: Config, fresh, rep):
 
 def _warn_changed_settings(saved: Config, config: Config, run_dir: Path) -> None:
     """Resuming with other optimisation or data settings works but is no longer exact: say so."""
-    free = {"steps", "log_every", "val_every", "ckpt_every", "keep_checkpoints"}
+    free = {"steps", "log_every", "val_every", "ckpt_every", "keep_checkpoints", "keep_steps"}
     diffs = [f"train.{f.name}: {getattr(saved.train, f.name)!r} -> {getattr(config.train, f.name)!r}"
              for f in dataclasses.fields(TrainConfig)
              if f.name not in free and getattr(saved.train, f.name) != getattr(config.train, f.name)]
