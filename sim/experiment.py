@@ -8,7 +8,17 @@ all seeds of a variant, together with the variant of the same parameter shapes (
 act_tau with act_o_tau), over the task's dataset;
 evaluate all the task's finished runs in ONE batched MJX program (sim.eval.evaluate_runs: the
 physics compiles once per task, the policies ride in it stacked per parameter shape), unless an
-earlier invocation already saved their rollouts; then write into one results folder:
+earlier invocation already saved their rollouts; then write into one results folder.
+
+Checkpoints: the main table shows every run at `--table-checkpoint` `best` (its best-validation
+checkpoint, as sim.eval picks; the default) or `last` (its final step). `--eval-steps S1 S2 ...`
+(e.g. `--steps 8000 --eval-steps 2000 4000 6000 8000`) also evaluates every run at those steps:
+training saves and keeps their checkpoints (train.keep_steps, beside the latest
+train.keep_checkpoints and the best-validation one), and each step is one more call of the task's
+compiled evaluation program (the params are its arguments; nothing compiles per step; `last` rides
+the call of the final step). Success rises after the validation minimum in ACT, so judge
+convergence on success against step (success_vs_step.png) beside the validation loss there (at
+multiples of train.val_every, 500 in the sim configs). The folder:
 
     results.md            the table, every cell "rate [lo, hi] (n)"; per-seed spread; the paper's
                           real-robot table beside it; Foam Stop equilibrium; sweeps; commit and
@@ -18,6 +28,9 @@ earlier invocation already saved their rollouts; then write into one results fol
     sweep_<field>.png     success per variant against each swept value (--sweep)
     rollouts/*.npz        per-episode outcomes, one file per run as its task is evaluated
                           (rebuild the report: python -m sim.report)
+    rollouts/steps/*.npz  the same at each --eval-steps checkpoint (success only, no Fₓ traces)
+    success_vs_step.{png,json}  with --eval-steps: per task success (Wilson 95 %, seeds pooled)
+                          per variant against training step, and each run's validation loss there
     runs/                 the training runs
     sweeps/<field>-<value>/  one such folder (results.md, rollouts/, runs/) per swept value
     experiment.json       settings, provenance (commit, versions, device), work and timings, per chunk
@@ -39,8 +52,9 @@ only together, when all of it fits; what comes back is then its rollouts, metric
 a later chunk never needs its checkpoints. At the end the invocation writes the report of what is
 finished and prints the command for the next chunk (the same command with `--out`); run it until
 it says the study is complete. A chunk cut off from outside resumes the same way: evaluated runs
-are neither retrained nor re-evaluated (their rollouts record the steps they were trained for),
-and an interrupted job continues from its runs' last checkpoints.
+are neither retrained nor re-evaluated (their rollouts record the steps they were trained for
+and the checkpoint they evaluated), a checkpoint evaluated before the cut (the table's, an eval
+step's) is not evaluated again, and an interrupted job continues from its runs' last checkpoints.
 """
 
 from __future__ import annotations
@@ -78,6 +92,7 @@ from sim.report import (
     EvalOutcomes,
     sweep_figure,
     sweep_markdown,
+    val_losses,
     write_report,
 )
 from sim.seeds import check_record_seed
@@ -162,6 +177,13 @@ class Args:
     sweep_variants: tuple[VariantName, ...] = ("act", "act_o", "act_o_tau")
     eval_worlds: int | None = None
     """Most worlds one evaluation call steps (default: 64 on a CPU, 4096 on a GPU)."""
+    eval_steps: tuple[int, ...] = ()
+    """Also evaluate every run at these training steps (e.g. 2000 4000 6000 8000; their checkpoints
+    are kept through training): success against step (success_vs_step.png) beside the validation
+    loss there, which exists at multiples of train.val_every (500 in the sim configs)."""
+    table_checkpoint: Literal["best", "last"] = "best"
+    """The checkpoint of every run in the main table: "best" validation loss (as sim.eval picks),
+    or "last" (the final step)."""
 
 
 def dataset_path(args: Args, task: str, demos: int | None = None, config=None) -> Path:
@@ -177,8 +199,12 @@ def run_path(out: Path, task: str, variant: str, seed: int) -> Path:
     return out / "runs" / f"{task}_{variant}-seed{seed}"
 
 
-def rollouts_path(out: Path, task: str, variant: str, seed: int) -> Path:
-    return out / "rollouts" / f"{task}-{variant}-seed{seed}.npz"
+def rollouts_path(out: Path, task: str, variant: str, seed: int, step: int | None = None) -> Path:
+    """The rollouts of the main table's checkpoint, or (`step`) of an --eval-steps checkpoint
+    (under rollouts/steps/, so that rollouts/*.npz stays the table's)."""
+    if step is None:
+        return out / "rollouts" / f"{task}-{variant}-seed{seed}.npz"
+    return out / "rollouts" / "steps" / f"{task}-{variant}-seed{seed}-step{step}.npz"
 
 
 def dataset_ready(path: Path, episodes: int, config=None) -> bool:
@@ -221,11 +247,12 @@ def run_finished(run: Path, steps: int) -> bool:
 
 
 def saved_rollouts(path: Path, run: Path, task: str, variant: str, seed: int, eval_seed: int,
-                   episodes: int, steps: int | None = None):
+                   episodes: int, steps: int | None = None, checkpoint: str | int | None = None):
     """The rollouts an earlier invocation saved for this run, or None when they no longer describe
     it: another task, variant, seed or episode count, a run trained for fewer than `steps`, or
-    written before the run's last checkpoint (the run was trained further since). Rollouts stand
-    without the run's checkpoints (a GPU chunk brings back no checkpoints)."""
+    written before the run's last checkpoint (the run was trained further since), or of another
+    `checkpoint` than asked (a step, or "best": the best-validation pick). Rollouts stand without
+    the run's checkpoints (a GPU chunk brings back no checkpoints)."""
     if not path.exists():
         return None
     try:
@@ -242,6 +269,10 @@ def saved_rollouts(path: Path, run: Path, task: str, variant: str, seed: int, ev
     if steps is not None and (trained if trained is not None else latest_step(run)) < steps:
         return None
     if trained is None and not checkpoints:  # older rollouts name no steps: the run must
+        return None
+    if checkpoint == "best" and roll.extra.get("table_checkpoint", "best") != "best":
+        return None
+    if isinstance(checkpoint, int) and roll.extra.get("step") != checkpoint:
         return None
     return roll
 
@@ -288,6 +319,24 @@ def plan_training(args: Args, out: Path, task: str, steps: int, runs=None,
     return jobs
 
 
+def evaluation_calls(todo: dict, pending: list, table_checkpoint: str, steps: int
+                     ) -> list[tuple[int | None, bool, int | None]]:
+    """The evaluation calls of a task's `pending` runs (`todo[run]`: None for the table's
+    checkpoint, the --eval-steps still missing), each (checkpoint step to load, None: the
+    best-validation one; fills the table; the eval step it is, or None). Every call evaluates all
+    pending runs, so every call has the shape of the first and runs its compiled program; the
+    table's "last" checkpoint shares the call of the eval step that is the final step."""
+    table = any(None in todo[r] for r in pending)
+    wanted = sorted({s for r in pending for s in todo[r] if s is not None})
+    calls: list[tuple[int | None, bool, int | None]] = []
+    if table and table_checkpoint == "best":
+        calls.append((None, True, None))
+    calls += [(s, table and table_checkpoint == "last" and s == steps, s) for s in wanted]
+    if table and table_checkpoint == "last" and steps not in wanted:
+        calls.append((steps, True, None))
+    return calls
+
+
 class ChunkClock:
     """The time left in this chunk; the first piece of work always starts (so every chunk progresses)."""
 
@@ -310,16 +359,26 @@ def estimate(history: list[dict], kind: str, task: str, default: float, **match)
     return max(own or [e["seconds"] for e in seen] or [default])
 
 
-def task_estimate(known: list[dict], task: str, record: bool, jobs: int, defaults: dict) -> float:
+def eval_estimate(known: list[dict], task: str, default: float, first: bool = True) -> float:
+    """One evaluation call of a task's runs (one checkpoint each): the first compiles its program,
+    a later one (another --eval-steps checkpoint) reuses it."""
+    once = estimate(known, "eval", task, default)
+    return once if first else estimate(known, "eval", task, once, compiles=0)
+
+
+def task_estimate(known: list[dict], task: str, record: bool, jobs: int, defaults: dict,
+                  evals: int = 1) -> float:
     """A whole task's time (--whole-tasks): the longest whole task before (of this task, else of
-    any), plus a recording where that one had none; else the sum of its pieces' estimates."""
+    any), plus a recording where that one had none; else the sum of its pieces' estimates
+    (`evals` evaluation calls: the table's checkpoint and the --eval-steps)."""
     rec = estimate(known, "record", task, defaults["record"]) if record else 0.0
     whole = [e for e in known if e.get("kind") == "task"]
     whole = [e for e in whole if e.get("task") == task] or whole
     if whole:
         return max(e["seconds"] + (0.0 if e.get("recorded") else rec) for e in whole)
     return (rec + jobs * estimate(known, "train", task, defaults["train"], full=True)
-            + estimate(known, "eval", task, defaults["eval"]))
+            + eval_estimate(known, task, defaults["eval"])
+            + (evals - 1) * eval_estimate(known, task, defaults["eval"], first=False))
 
 
 def next_command(argv: list[str], out: Path) -> str:
@@ -334,7 +393,8 @@ def run_config(args: Args, task: str, variant: str, seed: int, data: Path):
     config = sim_sweep.run_config(get_config(f"{task}_{variant}"),
                                   [sim_sweep.split_assignment(a, "--config-set") for a in args.config_set])
     train = dataclasses.replace(config.train, seed=seed, steps=args.steps or config.train.steps,
-                                batch_size=args.batch_size or config.train.batch_size)
+                                batch_size=args.batch_size or config.train.batch_size,
+                                keep_steps=tuple(sorted(set(args.eval_steps))))
     return dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(data)), train=train)
 
 
@@ -490,6 +550,9 @@ def main(argv: list[str] | None = None) -> Path:
     meta.setdefault("chunks", []).append(chunk)
     evaluations = {(e.get("point", ""), e["task"], e["variant"], e["seed"]): e
                    for e in meta.get("evaluations", [])}
+    step_evaluations = {(e["point"], e["task"], e["variant"], e["seed"], e["eval_step"]): e
+                        for e in meta.get("step_evaluations", [])}
+    eval_steps = tuple(sorted(set(args.eval_steps)))
     defaults = DEFAULT_S[backend_kind()]
     CompileTally.listen()
     # from the command line the process start counts; from Python, the call
@@ -497,6 +560,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     def save_meta():
         meta["evaluations"] = list(evaluations.values())
+        meta["step_evaluations"] = [{**e, "eval_step": k[-1]} for k, e in step_evaluations.items()]
         meta_path.write_text(json.dumps(meta, indent=2))
 
     def did(kind: str, task: str, t0: float, tally: tuple, point: Point, **info):
@@ -520,18 +584,37 @@ def main(argv: list[str] | None = None) -> Path:
         return max(run_config(args, task, v, 0, data_of(point, task)).train.steps
                    for v in point.variants)
 
-    def rollouts_of(point: Point, task: str, variant: str, seed: int):
-        return saved_rollouts(rollouts_path(point.folder, task, variant, seed),
+    if eval_steps and eval_steps[0] < 1:
+        raise ExperimentError(f"--eval-steps: steps must be >= 1 (got {eval_steps[0]})")
+    for point in points:  # refused before any work
+        for task in point.tasks:
+            if eval_steps and eval_steps[-1] > steps_of(point, task):
+                raise ExperimentError(
+                    f"--eval-steps {' '.join(map(str, eval_steps))}: {task} trains for "
+                    f"{steps_of(point, task)} steps; pass steps up to that (or more --steps)")
+
+    def table_checkpoint(point: Point, task: str) -> str | int:
+        return "best" if args.table_checkpoint == "best" else steps_of(point, task)
+
+    def rollouts_of(point: Point, task: str, variant: str, seed: int, step: int | None = None):
+        """The saved rollouts of the table's checkpoint, or of the --eval-steps `step`."""
+        return saved_rollouts(rollouts_path(point.folder, task, variant, seed, step),
                               run_path(point.folder, task, variant, seed), task, variant, seed,
                               args.eval_seed, episodes_for(args, task_of(point, task)),
-                              steps_of(point, task))
+                              steps_of(point, task),
+                              table_checkpoint(point, task) if step is None else step)
+
+    def unevaluated(point: Point, task: str, variant: str, seed: int) -> list[int | None]:
+        """What this run still needs evaluated: None (the table's checkpoint), eval steps."""
+        return [s for s in (None, *eval_steps) if rollouts_of(point, task, variant, seed, s) is None]
 
     def work_on(point: Point, task: str) -> str | None:
         """This chunk's share of one task of one point; returns why it stopped, or None when the
         task is done."""
         where = f"{task}" + (f" ({point.label})" if point.label else "")
         runs = [(v, s) for v in point.variants for s in args.seeds]
-        pending = [r for r in runs if rollouts_of(point, task, *r) is None]
+        todo = {r: unevaluated(point, task, *r) for r in runs}
+        pending = [r for r in runs if todo[r]]
         if not pending:
             return None
         task_obj, data, steps = task_of(point, task), data_of(point, task), steps_of(point, task)
@@ -541,8 +624,10 @@ def main(argv: list[str] | None = None) -> Path:
         t_task, tally_task = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
         # this chunk trains and evaluates the whole task: its time is a whole task's
         started_clean = bool(jobs) and all(j.start == 0 for j in jobs)
+        calls = evaluation_calls(todo, pending, args.table_checkpoint, steps)
         if args.whole_tasks:
-            need = task_estimate(history + chunk["work"], task, need_record, len(jobs), defaults)
+            need = task_estimate(history + chunk["work"], task, need_record, len(jobs), defaults,
+                                 evals=len(calls))
             if not clock.fits(need):
                 return f"{where} (≈ {need:.0f} s) may not fit the {clock.left():.0f} s left"
         if need_record:
@@ -571,31 +656,51 @@ def main(argv: list[str] | None = None) -> Path:
                 reached=reached, steps=steps, full=job.start == 0 and reached >= steps)
             if not all(run_finished(run_path(point.folder, task, v, s), steps) for v, s in job.runs):
                 return "the time limit stopped training"
-        known = history + chunk["work"]
-        if not args.whole_tasks and not clock.fits(estimate(known, "eval", task, defaults["eval"])):
-            return f"evaluating {where} may not fit the {clock.left():.0f} s left"
-        t0, tally = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
         dirs = [run_path(point.folder, task, v, s) for v, s in pending]
-        console.print(f"[bold cyan]{where}: evaluating {len(dirs)} runs × {episodes} episodes in "
-                      "one program")
-        # every point's program records the Fₓ traces, so that points of equal physics share it
-        results = sim_eval.evaluate_runs(dirs, task=task_obj, episodes=episodes,
-                                         seed=args.eval_seed, programs=_PROGRAMS,
-                                         max_worlds=args.eval_worlds)
-        for (variant, seed), res in zip(pending, results, strict=True):
-            roll = res.outcomes
-            if not point.force_x:  # a swept point's figure is success only: keep its files small
-                roll.force_x = None
-            roll.save(rollouts_path(point.folder, task, variant, seed))
-            evaluations[(point.label, task, variant, seed)] = {
-                "point": point.label, "task": task, "variant": variant, "seed": seed,
-                "run": str(run_path(point.folder, task, variant, seed)),
-                "success": float(roll.success["success"].mean()), "n": roll.n,
-                "step": roll.extra.get("step"), "trained_steps": roll.extra.get("trained_steps")}
-        res = results[0]
-        did("eval", task, t0, tally, point, runs=len(dirs), episodes=episodes,
-            program_compile_s=round(res.seconds_compile, 1), program_run_s=round(res.seconds_run, 1),
-            control_steps_per_s=round(len(dirs) * res.control_steps / max(res.seconds_run, 1e-9)))
+        lost = [f"{d.name} step {step}" for step, _, _ in calls if step is not None for d in dirs
+                if not (d / "checkpoints" / str(step)).is_dir()]
+        if lost:  # trained before --eval-steps named these steps: their checkpoints were pruned
+            raise ExperimentError(f"no checkpoint of {', '.join(lost)} to evaluate (trained without "
+                                  "these --eval-steps); delete those run folders to train them "
+                                  "again, or pass other --eval-steps")
+        for i, (step, table, step_file) in enumerate(calls):
+            known = history + chunk["work"]
+            if not args.whole_tasks and not clock.fits(eval_estimate(known, task, defaults["eval"],
+                                                                     first=i == 0)):
+                return f"evaluating {where} may not fit the {clock.left():.0f} s left"
+            t0, tally = time.perf_counter(), (CompileTally.count, CompileTally.seconds)
+            which = "the best-validation checkpoint" if step is None else f"step {step}"
+            console.print(f"[bold cyan]{where}: evaluating {len(dirs)} runs × {episodes} episodes "
+                          f"at {which} in one program")
+            # every point's program records the Fₓ traces, so that points of equal physics share
+            # it; every checkpoint of these runs is an argument of the same compiled program
+            results = sim_eval.evaluate_runs(dirs, task=task_obj, episodes=episodes,
+                                             seed=args.eval_seed, programs=_PROGRAMS,
+                                             max_worlds=args.eval_worlds, step=step)
+            for (variant, seed), res in zip(pending, results, strict=True):
+                roll = res.outcomes
+                entry = {"point": point.label, "task": task, "variant": variant, "seed": seed,
+                         "run": str(run_path(point.folder, task, variant, seed)),
+                         "success": float(roll.success["success"].mean()), "n": roll.n,
+                         "step": roll.extra.get("step"),
+                         "trained_steps": roll.extra.get("trained_steps")}
+                if step_file is not None:  # success against step: no Fₓ traces, small files
+                    dataclasses.replace(roll, force_x=None).save(
+                        rollouts_path(point.folder, task, variant, seed, step_file))
+                    step_evaluations[(point.label, task, variant, seed, step_file)] = entry
+                if table:
+                    roll.extra["table_checkpoint"] = args.table_checkpoint
+                    if not point.force_x:  # a swept point's figure is success only: small files
+                        roll.force_x = None
+                    roll.save(rollouts_path(point.folder, task, variant, seed))
+                    evaluations[(point.label, task, variant, seed)] = entry
+            res = results[0]
+            did("eval", task, t0, tally, point, runs=len(dirs), episodes=episodes,
+                checkpoint="best" if step is None else step,
+                program_compile_s=round(res.seconds_compile, 1),
+                program_run_s=round(res.seconds_run, 1),
+                control_steps_per_s=round(len(dirs) * res.control_steps
+                                          / max(res.seconds_run, 1e-9)))
         if started_clean and len(pending) == len(runs):
             did("task", task, t_task, tally_task, point, recorded=need_record)
         return None
@@ -610,9 +715,10 @@ def main(argv: list[str] | None = None) -> Path:
             break
 
     missing: set[tuple[str, str, str, int]] = set()
+    at_steps: dict[str, list[EvalOutcomes]] = {}  # per point folder: the --eval-steps rollouts
 
     def collect(point: Point) -> list[EvalOutcomes]:
-        got = []
+        got, steps_got = [], []
         for task in point.tasks:
             for variant in point.variants:
                 for seed in args.seeds:
@@ -621,7 +727,19 @@ def main(argv: list[str] | None = None) -> Path:
                         missing.add((str(point.folder), task, variant, seed))
                     else:
                         got.append(roll)
+                    for step in eval_steps:
+                        if (roll := rollouts_of(point, task, variant, seed, step)) is None:
+                            missing.add((str(point.folder), task, variant, seed))
+                        else:
+                            steps_got.append(roll)
+        at_steps[str(point.folder)] = steps_got
         return got
+
+    def write(point: Point, rollouts, sections):
+        val = {(t, v, s): val_losses(run_path(point.folder, t, v, s))
+               for t in point.tasks for v in point.variants for s in args.seeds}
+        return _write(point, rollouts, missing_in(point), args, meta, data_of, sections,
+                      at_steps[str(point.folder)], val)
 
     def missing_in(point: Point) -> int:
         return sum(m[0] == str(point.folder) for m in missing)
@@ -636,11 +754,11 @@ def main(argv: list[str] | None = None) -> Path:
     for _, series in sweeps:
         for _, point in series:
             if point.folder != out and (rolls := collect(point)):
-                _write(point, rolls, missing_in(point), args, meta, data_of, [])
+                write(point, rolls, [])
     base_rollouts = collect(base)
     meta["complete"] = not missing
-    if base_rollouts or sections:
-        files = _write(base, base_rollouts, missing_in(base), args, meta, data_of, sections)
+    if base_rollouts or sections or at_steps[str(out)]:
+        files = write(base, base_rollouts, sections)
         console.print(f"results in {out}/ ({', '.join(sorted(p.name for p in files.values()))})")
     save_meta()
     if missing:
@@ -684,7 +802,8 @@ def _preamble(point: Point, args: Args, meta: dict, rollouts, missing: int) -> s
     return "\n".join(lines)
 
 
-def _write(point: Point, rollouts, missing: int, args: Args, meta: dict, data_of, sections):
+def _write(point: Point, rollouts, missing: int, args: Args, meta: dict, data_of, sections,
+           step_rollouts=(), val=None):
     demo_fx = None
     for task in point.tasks:
         data = data_of(point, task)
@@ -693,7 +812,9 @@ def _write(point: Point, rollouts, missing: int, args: Args, meta: dict, data_of
     return write_report(rollouts, point.folder, demo_fx=demo_fx, print_tables=not point.label,
                         preamble=_preamble(point, args, meta, rollouts, missing),
                         paper=not point.label, sections=sections,
-                        settings=dataclasses.asdict(args), provenance=meta["provenance"])
+                        table_checkpoint=args.table_checkpoint, step_outcomes=step_rollouts,
+                        val_losses=val, settings=dataclasses.asdict(args),
+                        provenance=meta["provenance"])
 
 
 if __name__ == "__main__":

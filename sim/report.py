@@ -36,6 +36,7 @@ from rich.console import Console
 from rich.table import Table
 
 from actjax.cli import UserError, entry_point
+from actjax.metrics_log import MetricsLog
 from sim.paper import FOAM_STOP_FINDING, PAPER_TABLE, VARIANT_NAMES
 
 Z_95 = 1.959963984540054  # two-sided 95 % normal quantile
@@ -366,11 +367,14 @@ def sweep_markdown(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes
 
 
 def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]],
-                 path: str | Path) -> Path:
-    """Success (Wilson 95 % bars) per variant against the swept value, one panel per task."""
+                 path: str | Path, numeric: bool = False) -> Path:
+    """Success (Wilson 95 % bars) per variant against the swept value, one panel per task;
+    `numeric`: the labels are numbers (training steps), placed at their values."""
     plt = pyplot()
     rows = sweep_rows(points)
     labels = [label for label, _ in points]
+    at = [float(label) for label in labels] if numeric else list(range(len(labels)))
+    gap = min(np.diff(at), default=1.0)  # the variants' markers sit side by side within it
     tasks = list(dict.fromkeys(r.task for _, r in rows))
     if not tasks:
         raise ValueError(f"no evaluated runs to plot for the sweep over {field}")
@@ -379,12 +383,13 @@ def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]
         variants = list(dict.fromkeys(r.variant for _, r in rows if r.task == task))
         for j, v in enumerate(variants):
             by = {label: r for label, r in rows if r.task == task and r.variant == v}
-            xs = [i + (j - (len(variants) - 1) / 2) * 0.06 for i, lab in enumerate(labels) if lab in by]
+            xs = [at[i] + (j - (len(variants) - 1) / 2) * 0.06 * gap
+                  for i, lab in enumerate(labels) if lab in by]
             rs = [by[lab] for lab in labels if lab in by]
             rate = np.array([r.rate for r in rs]) * 100
             err = np.array([[r.rate - r.lo for r in rs], [r.hi - r.rate for r in rs]]) * 100
             ax.errorbar(xs, rate, yerr=err, marker="o", capsize=3, label=v)
-        ax.set_xticks(range(len(labels)), labels)
+        ax.set_xticks(at, labels)
         ax.set_xlabel(field)
         ax.set_ylim(-2, 102)
         ax.set_title(task)
@@ -392,6 +397,76 @@ def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]
     axes[0][0].set_ylabel("success [%] (Wilson 95 %)")
     axes[0][-1].legend(fontsize=8)
     return _save(plt, fig, path)
+
+
+# ------------------------------------------------------------------------------ training steps
+
+STEP_FIELD = "training step"
+
+
+def by_step(outcomes: Sequence[EvalOutcomes]) -> list[tuple[str, list[EvalOutcomes]]]:
+    """Outcomes of several checkpoints per run (sim.experiment --eval-steps) as sweep points:
+    (step, the outcomes of that step), steps ascending; `sweep_markdown` / `sweep_figure` with
+    STEP_FIELD draw success against training step."""
+    groups: dict[int, list[EvalOutcomes]] = {}
+    for r in outcomes:
+        groups.setdefault(int(r.extra["step"]), []).append(r)
+    return [(str(step), groups[step]) for step in sorted(groups)]
+
+
+def val_losses(run_dir: str | Path) -> dict[int, float]:
+    """A run folder's validation loss per step (its metrics.jsonl; {} where it has none)."""
+    return {int(r["step"]): float(r["loss"]) for r in MetricsLog(Path(run_dir)).read()
+            if r.get("split") == "val"}
+
+
+def val_loss_markdown(outcomes: Sequence[EvalOutcomes],
+                      losses: Mapping[tuple[str, str, int], Mapping[int, float]]) -> str:
+    """The validation loss of every run at the evaluated steps: one row per (task, variant,
+    seed), one column per step ("—": no validation at that step)."""
+    steps = sorted({int(r.extra["step"]) for r in outcomes})
+    runs = list(dict.fromkeys((r.task, r.variant, r.train_seed) for r in outcomes))
+    lines = ["| task | variant | seed | " + " | ".join(f"val loss @ {s}" for s in steps) + " |",
+             "|---|---|---|" + "---|" * len(steps)]
+    for task, variant, seed in runs:
+        at = losses.get((task, variant, seed), {})
+        lines.append(f"| {task} | {variant} | {seed} | "
+                     + " | ".join(f"{at[s]:.4f}" if s in at else "—" for s in steps) + " |")
+    return "\n".join(lines)
+
+
+def checkpoint_markdown(outcomes: Sequence[EvalOutcomes], choice: str) -> str:
+    """Which checkpoint of every run the table shows: per task and variant, the step of each
+    training seed (of how many trained)."""
+    said = {"best": "its best-validation checkpoint", "last": "its last checkpoint"}.get(choice, choice)
+    lines = [f"The table shows every run at {said} (--table-checkpoint {choice}):", "",
+             "| task | variant | evaluated step per seed | trained steps |", "|---|---|---|---|"]
+    cells: dict[tuple[str, str], list[EvalOutcomes]] = {}
+    for r in outcomes:
+        cells.setdefault((r.task, r.variant), []).append(r)
+    for (task, variant), rs in cells.items():
+        rs = sorted(rs, key=lambda r: (r.train_seed is None, r.train_seed or 0))
+        steps = ", ".join(f"seed {r.train_seed}: {r.extra.get('step', '?')}" for r in rs)
+        trained = sorted({str(r.extra.get("trained_steps", "?")) for r in rs})
+        lines.append(f"| {task} | {variant} | {steps} | {' / '.join(trained)} |")
+    return "\n".join(lines)
+
+
+def steps_json(outcomes: Sequence[EvalOutcomes],
+               losses: Mapping[tuple[str, str, int], Mapping[int, float]], path: str | Path) -> Path:
+    """success_vs_step.json: the pooled success rows per step, and every run's validation loss
+    at the evaluated steps."""
+    points = by_step(outcomes)
+    steps = [int(label) for label, _ in points]
+    runs = dict.fromkeys((r.task, r.variant, r.train_seed) for r in outcomes)
+    data = {"interval": "Wilson score, 95 %",
+            "rows": [{"step": int(label), **row.__dict__} for label, row in sweep_rows(points)],
+            "val_loss": [{"task": t, "variant": v, "seed": s, "step": step,
+                          "val_loss": losses.get((t, v, s), {}).get(step)}
+                         for t, v, s in runs for step in steps]}
+    path = Path(path)
+    path.write_text(json.dumps(data, indent=2))
+    return path
 
 
 def _save(plt, fig, path: str | Path) -> Path:
@@ -548,13 +623,20 @@ def foam_force_figure(outcomes: Sequence[EvalOutcomes], demo_fx: Mapping[str, Se
 def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
                  demo_fx: Mapping[str, Sequence[np.ndarray]] | None = None,
                  print_tables: bool = True, preamble: str = "", paper: bool = False,
-                 sections: Sequence[str] = (), **json_extra) -> dict[str, Path]:
+                 sections: Sequence[str] = (), table_checkpoint: str | None = None,
+                 step_outcomes: Sequence[EvalOutcomes] = (),
+                 val_losses: Mapping[tuple[str, str, int], Mapping[int, float]] | None = None,
+                 **json_extra) -> dict[str, Path]:
     """Everything for a list of evaluations into `out_dir`: success.{json,csv,png}, results.md and,
     when Foam Stop outcomes and demonstrations are given, foam_force.png + equilibrium rows.
 
     `preamble` goes under the title (settings, commit, versions); with several training seeds a
-    per-seed spread table follows the pooled one; `paper`: the paper's real-robot table beside
-    the simulated cells (sim.paper); `sections`: markdown appended at the end (e.g. sweeps)."""
+    per-seed spread table follows the pooled one; `table_checkpoint` ("best" / "last"): a table of
+    the checkpoint step each run was evaluated at; `step_outcomes` (the same runs at several
+    checkpoints, sim.experiment --eval-steps): success against training step,
+    success_vs_step.{png,json}, with each run's validation loss there from `val_losses`
+    ((task, variant, seed) -> {step: loss}); `paper`: the paper's real-robot table beside the
+    simulated cells (sim.paper); `sections`: markdown appended at the end (e.g. sweeps)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(outcomes)
@@ -567,6 +649,20 @@ def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
                markdown_table(spreads, cell=SeedSpread.cell,
                               note="Cells: success rate of each training seed on its own evaluation "
                                    "episodes, in seed order, and their sample standard deviation.")]
+    if table_checkpoint is not None:
+        md += ["", "## Evaluated checkpoints", "", checkpoint_markdown(outcomes, table_checkpoint)]
+    if step_outcomes:
+        points = by_step(step_outcomes)
+        files["steps_png"] = sweep_figure(STEP_FIELD, points, out / "success_vs_step.png",
+                                         numeric=True)
+        files["steps_json"] = steps_json(step_outcomes, val_losses or {}, out / "success_vs_step.json")
+        md += ["", "## Success against training step", "",
+               "Every run evaluated at each of these checkpoints on the same episodes as the table; "
+               "training seeds pooled.", "", sweep_markdown(STEP_FIELD, points)]
+        if val_losses is not None:
+            md += ["Validation loss of each run there (its metrics.jsonl):", "",
+                   val_loss_markdown(step_outcomes, val_losses), ""]
+        md += ["![success against training step](success_vs_step.png)"]
     if paper:
         md += ["", "## Beside the paper (real ALOHA Solo)", "", paper_markdown(rows)]
         json_extra["paper"] = paper_cells(rows)
@@ -614,6 +710,9 @@ class Args:
     """Results folder."""
     demos: Path | None = None
     """Foam Stop dataset whose demonstrations the Fₓ figure compares against."""
+    step_rollouts: tuple[Path, ...] = ()
+    """rollouts/steps/*.npz of sim.experiment --eval-steps: success against training step (the
+    validation losses beside it need the run folders: sim.experiment rebuilds those)."""
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -621,7 +720,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = tyro.cli(Args, args=argv, prog="python -m sim.report")
     if not args.rollouts:
         raise ReportError("no rollouts files given; pass the rollouts-*.npz files to report on")
-    missing = [str(f) for f in args.rollouts if not f.is_file()]
+    missing = [str(f) for f in (*args.rollouts, *args.step_rollouts) if not f.is_file()]
     if missing:
         raise ReportError(f"no rollouts file {', '.join(missing)} (sim.eval / sim.experiment "
                           "write them under <results>/rollouts/)")
@@ -635,7 +734,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             demo_fx = demo_force_x(args.demos)
         except DatasetError as e:
             raise ReportError(f"--demos: {e}") from None
-    write_report([EvalOutcomes.load(f) for f in args.rollouts], args.out, demo_fx=demo_fx)
+    write_report([EvalOutcomes.load(f) for f in args.rollouts], args.out, demo_fx=demo_fx,
+                 step_outcomes=[EvalOutcomes.load(f) for f in args.step_rollouts])
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from sim.experiment import (
     Args,
     ChunkClock,
     estimate,
+    evaluation_calls,
     next_command,
     plan_training,
     run_path,
@@ -51,6 +52,9 @@ def test_evaluates_again_when_anything_differs(tmp_path):
     assert saved_rollouts(path, run, "foam_stop", "act_tau", 1, 7, 4) is None  # other eval seed
     assert saved_rollouts(path, run, "foam_stop", "act_o_tau", 1, 0, 4) is None
     assert saved_rollouts(tmp_path / "missing.npz", run, "foam_stop", "act_tau", 1, 0, 4) is None
+    # another checkpoint than the one asked for (--table-checkpoint last, an --eval-steps step)
+    assert saved_rollouts(path, run, "foam_stop", "act_tau", 1, 0, 4, checkpoint="best") is not None
+    assert saved_rollouts(path, run, "foam_stop", "act_tau", 1, 0, 4, checkpoint=300) is None
 
 
 def test_evaluates_again_after_further_training_or_a_damaged_file(tmp_path):
@@ -99,6 +103,13 @@ def test_plans_every_seed_and_same_shape_variant_of_a_task_as_one_job(tmp_path):
         ((("act", 1), ("act", 2), ("act_o", 1), ("act_o", 2)), 1500),
         ((("act_tau", 1),), 500),
         ((("act_tau", 0), ("act_tau", 2), ("act_o_tau", 0), ("act_o_tau", 1), ("act_o_tau", 2)), 0)]
+    # evaluation calls of the pending runs (None: the table's checkpoint; eval steps): every call
+    # evaluates all of them (one program shape); the table's last checkpoint rides step 3000's
+    todo = {("act", 0): [None, 1000, 3000], ("act", 1): [3000]}
+    assert evaluation_calls(todo, list(todo), "last", 3000) == [(1000, False, 1000), (3000, True, 3000)]
+    assert evaluation_calls(todo, list(todo), "best", 3000) == [
+        (None, True, None), (1000, False, 1000), (3000, False, 3000)]
+    assert evaluation_calls({("act", 0): [None]}, [("act", 0)], "last", 3000) == [(3000, True, None)]
 
 
 def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chunk(tmp_path):
@@ -123,6 +134,9 @@ def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chu
     assert task_estimate(history, "foam_stop", False, 2, defaults) == 150.0
     assert task_estimate(history, "foam_stop", True, 2, defaults) == 180.0
     assert task_estimate(history, "plug_insert", True, 2, defaults) == 180.0  # foam's, + its record
+    # more evaluation calls (--eval-steps): the first compiles, the others reuse its program
+    assert task_estimate([], "foam_stop", True, 2, defaults, evals=3) == 60 + 2 * 60 + 3 * 90
+    assert task_estimate(history[:4], "board_wipe", False, 0, defaults, evals=3) == 500 + 2 * 4
     cmd = next_command(["--tasks", "foam_stop", "--seeds", "0", "1"], tmp_path / "res")
     assert cmd == f"python -m sim.experiment --tasks foam_stop --seeds 0 1 --out {tmp_path / 'res'}"
     assert next_command(["--out", "x"], tmp_path) == "python -m sim.experiment --out x"
@@ -130,14 +144,16 @@ def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chu
 
 # ------------------------------------------------------------------------------ the whole chain
 # One tiny study on the CPU (Foam Stop of 1 s, 4 demos, act and act_o_tau x seeds 0 and 1, a
-# 16-wide model, 6 steps, 3 evaluation episodes), run chunk after chunk as a GPU lease would.
+# 16-wide model, 6 steps, 3 evaluation episodes, evaluated at steps 2 and 6 with the last in the
+# table, one latest checkpoint kept), run chunk after chunk as a GPU lease would.
 
 TINY = ["--tasks", "foam_stop", "--variants", "act", "act_o_tau", "--seeds", "0", "1",
         "--demos", "4", "--episodes", "3", "--steps", "6", "--batch-size", "4",
         "--task-set", "episode_seconds=1",
         "--config-set", "model.chunk=8", "model.hidden_dim=16", "model.ff_dim=32", "model.n_heads=2",
         "model.n_encoder_layers=1", "model.n_decoder_layers=1", "model.n_vae_encoder_layers=1",
-        "model.latent_dim=4", "train.val_every=3", "train.ckpt_every=3", "train.log_every=3"]
+        "model.latent_dim=4", "train.val_every=2", "train.ckpt_every=2", "train.log_every=3",
+        "train.keep_checkpoints=1", "--eval-steps", "2", "6", "--table-checkpoint", "last"]
 SWEEP = ["--sweep", "demos=3,4", "--sweep-variants", "act", "act_o_tau"]
 
 
@@ -203,10 +219,11 @@ def test_the_study_runs_chunk_after_chunk_and_resumes_without_checkpoints(chain)
     # chunk 1: the recording, then no time to train; it names the command of the next chunk
     assert [w["kind"] for w in got["chunk1"]] == ["record"] and got["chunk1_compiles"]["advance"] == 1
     assert f"--out {a}" in " ".join(got["chunk1_out"].split()) and not got["chunk1_rollouts"]
-    # chunk 2: both jobs (act; act_o_tau) and ONE evaluation program for the task's 4 runs
-    assert [w["kind"] for w in got["chunk2"]] == ["train", "train", "eval", "task"]
+    # chunk 2: both jobs (act; act_o_tau) and ONE evaluation program for the task's 4 runs at
+    # both eval steps (the table's last checkpoint is step 6's evaluation)
+    assert [w["kind"] for w in got["chunk2"]] == ["train", "train", "eval", "eval", "task"]
     assert got["chunk2_compiles"]["evaluation_program"] == 1
-    assert sorted(p.name for p in (a / "rollouts").iterdir()) == [
+    assert sorted(p.name for p in (a / "rollouts").glob("*.npz")) == [
         f"foam_stop-{v}-seed{s}.npz" for v in ("act", "act_o_tau") for s in (0, 1)]
     # chunk 3 on the packed copy (no checkpoints): the base runs are not trained again; the
     # swept value demos=4 is the base study, demos=3 its own point, recorded with the compiled
@@ -215,7 +232,7 @@ def test_the_study_runs_chunk_after_chunk_and_resumes_without_checkpoints(chain)
     assert not list((b / "runs").rglob("checkpoints"))  # the base runs were not trained again
     assert [(w["kind"], w["point"]) for w in got["chunk3"]] == [
         ("record", "demos=3"), ("train", "demos=3"), ("train", "demos=3"), ("eval", "demos=3"),
-        ("task", "demos=3")]
+        ("eval", "demos=3"), ("task", "demos=3")]
     assert got["chunk3_compiles"]["advance"] == 0 and got["chunk3_compiles"]["evaluation_program"] == 0
     assert got["chunk4"] == []  # complete: nothing left to do
     meta = json.loads((b / "experiment.json").read_text())
@@ -244,8 +261,35 @@ def test_a_run_evaluated_with_its_task_matches_it_evaluated_alone(chain):
     a, _, _ = chain
     run = a / "runs" / "foam_stop_act_o_tau-seed1"
     [alone] = evaluate_runs([run], task=make("foam_stop", episode_seconds=1), episodes=3,
-                            show_progress=False)
+                            show_progress=False, step=6)  # the table's (--table-checkpoint last)
     grouped = EvalOutcomes.load(a / "rollouts" / "foam_stop-act_o_tau-seed1.npz")
     np.testing.assert_array_equal(alone.outcomes.modes, grouped.modes)
     np.testing.assert_array_equal(alone.outcomes.success["success"], grouped.success["success"])
     np.testing.assert_allclose(alone.outcomes.force_x, grouped.force_x, rtol=2e-3, atol=2e-2)
+
+
+@pytest.mark.slow
+def test_the_study_evaluates_every_eval_step_and_tables_the_chosen_checkpoint(chain):
+    a, b, _ = chain
+    runs = [(v, s) for v in ("act", "act_o_tau") for s in (0, 1)]
+    for folder in (a, b, b / "sweeps" / "demos-3"):
+        assert sorted(p.name for p in (folder / "rollouts" / "steps").iterdir()) == [
+            f"foam_stop-{v}-seed{s}-step{k}.npz" for v, s in runs for k in (2, 6)]
+        for v, s in runs:
+            table = EvalOutcomes.load(folder / "rollouts" / f"foam_stop-{v}-seed{s}.npz")
+            assert (table.extra["step"], table.extra["table_checkpoint"]) == (6, "last")
+            early = EvalOutcomes.load(folder / "rollouts" / "steps" / f"foam_stop-{v}-seed{s}-step2.npz")
+            assert early.extra["step"] == 2 and early.n == 3
+        md = (folder / "results.md").read_text()
+        for part in ("--table-checkpoint last", "seed 0: 6, seed 1: 6", "## Success against "
+                     "training step", "training step=2", "val loss @ 6",
+                     "![success against training step](success_vs_step.png)"):
+            assert part in md, part
+        assert (folder / "success_vs_step.png").stat().st_size > 0
+        rows = json.loads((folder / "success_vs_step.json").read_text())
+        assert {r["step"] for r in rows["rows"]} == {2, 6}
+        assert all(r["val_loss"] is not None for r in rows["val_loss"])
+    # step 2 outlived training although only the latest checkpoint is kept (and the best one)
+    assert all("2" in {p.name for p in (a / "runs" / f"foam_stop_{v}-seed{s}" / "checkpoints").iterdir()}
+               for v, s in runs)
+    assert len(json.loads((b / "experiment.json").read_text())["step_evaluations"]) == 16
