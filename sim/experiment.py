@@ -672,11 +672,15 @@ def main(argv: list[str] | None = None) -> Path:
             which = "the best-validation checkpoint" if step is None else f"step {step}"
             console.print(f"[bold cyan]{where}: evaluating {len(dirs)} runs × {episodes} episodes "
                           f"at {which} in one program")
-            # every point's program records the Fₓ traces, so that points of equal physics share
-            # it; every checkpoint of these runs is an argument of the same compiled program
+            # every point's program records what the Fₓ traces are computed from, so that points
+            # of equal physics share it, and every checkpoint of these runs is an argument of the
+            # same compiled program; the traces (host time) only where they are kept
+            fx = task_obj.reports_force_equilibrium
             results = sim_eval.evaluate_runs(dirs, task=task_obj, episodes=episodes,
                                              seed=args.eval_seed, programs=_PROGRAMS,
-                                             max_worlds=args.eval_worlds, step=step)
+                                             max_worlds=args.eval_worlds, step=step,
+                                             record=("qpos", "effort") if fx else (),
+                                             force_x=fx and table and point.force_x)
             for (variant, seed), res in zip(pending, results, strict=True):
                 roll = res.outcomes
                 entry = {"point": point.label, "task": task, "variant": variant, "seed": seed,
@@ -688,10 +692,8 @@ def main(argv: list[str] | None = None) -> Path:
                     dataclasses.replace(roll, force_x=None).save(
                         rollouts_path(point.folder, task, variant, seed, step_file))
                     step_evaluations[(point.label, task, variant, seed, step_file)] = entry
-                if table:
+                if table:  # with Fₓ only in the base study (a swept point's figure is success)
                     roll.extra["table_checkpoint"] = args.table_checkpoint
-                    if not point.force_x:  # a swept point's figure is success only: small files
-                        roll.force_x = None
                     roll.save(rollouts_path(point.folder, task, variant, seed))
                     evaluations[(point.label, task, variant, seed)] = entry
             res = results[0]
