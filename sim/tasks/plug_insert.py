@@ -51,10 +51,17 @@ servo torque = kp x error capped at the stall torque, MJCF gravity, the TCP Jaco
 with the leader on its table (80 mm below the top) `sysid_p` can give 130-160 N and `xm_motor`
 (ALOHA's P 800: stall 10.6 N*m per XM540, 21.2 on the paired shoulder and elbow) 82-93 N if the
 contact held the pads in x and pitch; it holds them only by friction (the plug's hinge and slide
-take no x force or pitch moment), and with x and pitch free the xm_motor balance is 36-39 N with
-the leader 20 mm above its table and the follower slid ~40 mm forward, off the top. None of the
-joints reaches its stall torque: the limit is the servos' stiffness against how far down the
-leader can go, not the motors.
+take no x force or pitch moment). None of the joints reaches its stall torque.
+What stalled xm_motor's presses was MuJoCo's soft friction, not the servos (plain MuJoCo, the
+recorded leaders of record_keys(0, 4)'s episodes 0, 2, 3 replayed, 15 s): at MuJoCo's default
+impratio 1 the pads crept 10-15 mm forward (+x) on the top over the 1.2 s press at |F_t| / F_n =
+0.22-0.25 (mu = 1: a real pad would stick); at the detent's peak F_n 35-40 N at 2.6-3.1 mm depth,
+shoulder 0.24-0.32 and elbow 0.29-0.32 of their stall torque, wrist angle 0.19-0.25 (errors
+0.04-0.06, 0.08-0.09, 0.05-0.07 rad; the PWM saturates at 0.22), the leader 40-48 mm below the
+top; the pads then bore on the top's edge, the lean grew 1.5 -> 5 deg (upright_tol), the pins
+jammed and the plug tipped to 30-37 deg. 50 solver iterations changed nothing; `impratio` 10
+(pyramidal or elliptic cone; episodes 0 and 3): the pads slid <= 3.4 mm, the lean stayed <= 3 deg,
+F_n reached 44-72 N and both replays inserted.
 
 Issue 14 (>= 90 % for the scripted operator under the realistic settings: the default operator,
 camera-like pose noise, lean_observation="initial", 9 s): record_keys(0, 16) 16/16 (lean_back 8/8,
@@ -82,8 +89,15 @@ plug seen past upright before descending (the second push takes ~4 s and oversho
 pressing against the seen lean (the aim moved 0.04 or 0.08 m per rad of it the other way:
 14/16 + 13/16, 12/16 + 12/16); pushing higher on the plug (push_height 34 mm: 14/16, 11/16);
 stopping the push for the lean it will see once it has reacted (with the 0.3 rad slowdown: 13/16,
-14/16). With
-`xm_motor` 0/16 within 15 s: every press stalls at the detent's peak (max depth <= 3 mm, 40 N).
+14/16). The figures above were measured at impratio 1; at impratio 10 (the default):
+record_keys(0, 16) 16/16, record_keys(1, 16) 16/16.
+With `xm_motor` (15 s; at 9 s it cannot finish: its presses start at 7.9-11.9 s): impratio 1
+record_keys(0, 16) 3/16, record_keys(1, 16) 3/16 (6 of the 20 presses started upright inserted);
+impratio 10: 9/16, 9/16. Of these 32, 20 presses started with the plug upright (< 5 deg) and 16
+of them inserted (4 still tipped at the detent's peak, 1.4-2.9 mm); 12 started leaning 5-22 deg
+(as many at impratio 1): the push overshot (the follower lags more under xm_motor than
+`push_slow_lean` spans) and the retry ran out of time. push_slow_lean 0.45 under xm_motor:
+12/16, 14/16 (not the default: under sysid_p it gave 15/16, 13/16).
 """
 
 from __future__ import annotations
@@ -106,12 +120,12 @@ PAD_HALF = 0.012  # closed finger block half width around the TCP [m]
 @dataclasses.dataclass(frozen=True)
 class PlugInsertConfig(base.TaskConfig):
     episode_seconds: float = 9.0
-    # The one task that keeps the sysID P law (`sysid_p`) as its default: under the X-series motor
-    # model at ALOHA's P 800 (`xm_motor`, every other task's default) the follower cannot push the
-    # plug past the detent (the static balance below: 36-39 N against 40 N, every press stalls at
-    # <= 3 mm), so no demonstration succeeds and there is nothing to learn from. That is an open
-    # finding of issue 14 (the contact model of pads on the plug's top, or the socket, is the
-    # suspect: the real arm inserts plugs at the same gains), not a choice made for any variant.
+    # The one task that keeps the sysID P law (`sysid_p`) as its default. Under the X-series motor
+    # model at ALOHA's P 800 (`xm_motor`, every other task's default) the presses stalled at the
+    # detent because the pads crept off the plug's top (MuJoCo's soft friction; `impratio` below
+    # fixes that: 3/16 + 3/16 -> 9/16 + 9/16 in 15 s), and the scripted operator still fails the
+    # rest (module docstring): its push, paced for sysid_p's lag, overshoots, and 9 s is too short
+    # for the slower arm. Open (issue 14), not a choice made for any variant.
     servo: servo_lib.ServoLaw = servo_lib.ServoConfig()
     start_tcp: tuple[float, float, float] = (0.32, 0.0, 0.12)
     center: tuple[float, float] = (0.36, 0.0)  # socket, uniform box around it [m]
@@ -133,9 +147,23 @@ class PlugInsertConfig(base.TaskConfig):
     insert_depth: float = 0.010  # m (seated is 0.014)
     attempt_release: float = 0.01  # m above the top that ends a press attempt
     lean_observation: str = "initial"  # env_state's lean: "initial" (at reset) or "live" (a leak)
+    # MuJoCo's frictional-to-normal constraint impedance ratio (<option impratio>). At MuJoCo's
+    # default 1 the friction of a soft contact gives way under a sustained tangential load far
+    # below mu * F_n: pressed, the pads crept 10-15 mm forward on the plug's top at |F_t| / F_n =
+    # 0.22-0.25 (mu = 1), came down on its edge and tipped it past upright_tol at the detent's peak.
+    # "Settings larger than 1 cause friction forces to be 'harder' than normal forces, having the
+    # general effect of preventing slip, without increasing the actual friction coefficient"
+    # (MuJoCo XML reference, option/impratio). 10 = MuJoCo Menagerie's ALOHA (aloha/aloha.xml:
+    # cone="elliptic" impratio="10"; its MJX version mjx_aloha.xml keeps impratio 10 with the
+    # pyramidal cone used here), the model the arm's sysID values come from. (The reference
+    # advises against high impratio with pyramidal cones; replayed presses behaved alike with
+    # either cone: module docstring.) 1 = MuJoCo's default, the contact before this field.
+    impratio: float = 10.0
 
     def __post_init__(self):
         super().__post_init__()
+        if self.impratio <= 0:
+            raise ValueError(f"PlugInsertConfig.impratio must be > 0, got {self.impratio}")
         if self.lean_observation not in ("live", "initial"):
             raise ValueError(f"PlugInsertConfig.lean_observation must be 'live' or 'initial', got "
                              f"{self.lean_observation!r}")
@@ -419,6 +447,7 @@ class PlugInsert(base.ContactTask):
 
     def build_model(self) -> mujoco.MjModel:
         m = super().build_model()
+        m.opt.impratio = self.config.impratio  # the pads' friction without soft-contact creep
         self._z_q = base.joint_qpos_adr(m, "plug_z")
         self._z_dof = base.joint_dof_adr(m, "plug_z")
         self._t_q = base.joint_qpos_adr(m, "plug_tilt")

@@ -73,8 +73,8 @@ def test_scripted_wipes_remove_the_marking(demos):
 def test_the_defaults_are_the_realistic_settings():
     """Issue 14: every command runs the motor-model servos, camera-like env_state and varied
     operators unless asked otherwise; a later edit must not silently revert them."""
-    # plug_insert keeps the sysID P law: under the motor model no demo passes its detent (the
-    # reason and the static-balance figures are in sim/tasks/plug_insert.py, PlugInsertConfig.servo)
+    # plug_insert keeps the sysID P law: under the motor model its operator inserts 9/16 + 9/16 in
+    # 15 s (the figures and why are in sim/tasks/plug_insert.py, PlugInsertConfig.servo)
     motor_tasks = set(TASKS) - {"plug_insert"}
     for name, cls in TASKS.items():
         cfg = cls.default_config()

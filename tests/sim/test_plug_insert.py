@@ -84,3 +84,12 @@ def test_follower_replay_stalls_on_the_detent(demos):
     assert d["metrics"]["success"].mean() >= 0.8
     assert metrics["success"].mean() <= 0.2, metrics["success"]
     assert np.median(metrics["max_depth"]) < cfg.detent_rise + cfg.detent_fall
+
+
+def test_the_pads_friction_is_hard(resets):
+    """The pads must not creep on the plug's top below mu * F_n (MuJoCo's soft friction at
+    impratio 1 slid them off it and no xm_motor press passed the detent): the model the
+    episodes run is built with the config's impratio."""
+    task, _ = resets(NAME)
+    assert task.config.impratio == 10.0
+    assert task.mj_model.opt.impratio == task.mjx_model.opt.impratio == task.config.impratio
