@@ -94,7 +94,9 @@ record_keys(0, 16) 16/16, record_keys(1, 16) 16/16.
 With `xm_motor` (15 s; at 9 s it cannot finish: its presses start at 7.9-11.9 s): impratio 1
 record_keys(0, 16) 3/16, record_keys(1, 16) 3/16 (6 of the 20 presses started upright inserted);
 impratio 10: 9/16, 9/16. Of these 32, 20 presses started with the plug upright (< 5 deg) and 16
-of them inserted (4 still tipped at the detent's peak, 1.4-2.9 mm); 12 started leaning 5-22 deg
+of them inserted (4 still tipped at the detent's peak, 1.4-2.9 mm: the pads had come down 6-7 mm
+forward of the top's centre on a plug leaning 2-3 deg, where F_n's lever and the pads' forward
+push on the top beat the pins' centring torque, `align_stiffness`); 12 started leaning 5-22 deg
 (as many at impratio 1): the push overshot (the follower lags more under xm_motor than
 `push_slow_lean` spans) and the retry ran out of time. push_slow_lean 0.45 under xm_motor:
 12/16, 14/16 (not the default: under sysid_p it gave 15/16, 13/16).
