@@ -79,8 +79,10 @@ class RecordError(UserError, ValueError):
 class DemoRunner:
     """Batched, compiled scripted-teleop / replay rollouts of one task (fixed batch size)."""
 
-    def __init__(self, task, batch: int = 16, chunk: int = CHUNK, world: bool = False):
-        """`world`: also trace each world's full qpos and model fields (what sim.render needs)."""
+    def __init__(self, task, batch: int = 16, chunk: int = CHUNK, world: bool = False,
+                 extra: dict | None = None):
+        """`world`: also trace each world's full qpos and model fields (what sim.render needs).
+        `extra`: more traces (name -> sim.rollout Trace) beside DEMO_TRACES."""
         if task.episode_steps % chunk:
             raise ValueError(f"episode of {task.episode_steps} steps is not a multiple of the "
                              f"chunk ({chunk}); pick episode_seconds or chunk to divide evenly")
@@ -92,28 +94,36 @@ class DemoRunner:
             traces["sim_qpos"] = TRACES["sim_qpos"]
             fields = jax.eval_shape(task.reset, jax.random.key(0)).info.get("model_fields") or {}
             traces.update({f"{MODEL_FIELD}{name}": _model_field_trace(name) for name in fields})
+        traces.update(extra or {})
         self.rollout = Rollout(task, self.controller, traces=traces)
         self._start = jax.jit(self._start_episodes)
         self._advance = jax.jit(functools.partial(self.rollout.advance, n_steps=chunk))
 
-    def _start_episodes(self, keys, noise_keys):
+    def _start_episodes(self, keys, noise_keys, worlds=None):
         """Episode i: world and operator from keys[i], sensor noise from noise_keys[i] (so a
-        replay can see fresh noise in the same world)."""
+        replay can see fresh noise in the same world); `worlds[i]`, where given, is the world's
+        own reset key instead (an evaluation's, sim.seeds.eval_keys)."""
         r_task, r_op = jax.vmap(jax.random.split, out_axes=1)(keys)
-        states = jax.vmap(self.task.reset)(r_task)
+        states = jax.vmap(self.task.reset)(r_task if worlds is None else worlds)
         states = states.replace(info={**states.info, "rng": noise_keys})
         return states, self.controller.init_from_states(states, keys=r_op)
 
-    def run(self, keys, leader=None, noise_seed: int = 0, progress: Progress | None = None):
+    def run(self, keys, leader=None, noise_seed: int = 0, progress: Progress | None = None,
+            worlds=None):
         """Roll out len(keys) <= batch episodes. `leader` (N, T, 7): replay it open loop instead of
-        the operator. Returns (trajectory dict of (N, T, ...) numpy arrays, final metrics dict,
-        hidden modes (N,))."""
+        the operator. `worlds` (N,): reset keys of the worlds as an evaluation draws them (default:
+        from `keys`, as a recording does). Returns (trajectory dict of (N, T, ...) numpy arrays,
+        final metrics dict, hidden modes (N,))."""
         n = len(keys)
         if n > self.batch:
             raise ValueError(f"{n} keys for a DemoRunner of batch {self.batch}")
         keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], self.batch - n, 0)])  # pad: one compile
+        if worlds is not None:
+            if len(worlds) != n:
+                raise ValueError(f"{len(worlds)} worlds for {n} keys")
+            worlds = jnp.concatenate([worlds, jnp.repeat(worlds[-1:], self.batch - n, 0)])
         noise = jax.random.split(jax.random.fold_in(jax.random.key(noise_seed), 7), self.batch)
-        states, carry = self._start(keys, noise)
+        states, carry = self._start(keys, noise, worlds)
         T = self.task.episode_steps
         if leader is None:
             params = {"leader": jnp.zeros((self.batch, T, 7), jnp.float32), "replay": jnp.bool_(False)}

@@ -51,12 +51,29 @@ TRACES: dict[str, Trace] = {
 }
 
 
+INFO_PREFIX = "info:"  # "info:KEY[.ATTR...]": a field of the task's per-world info (e.g. ink_work)
+
+
+def info_trace(path: str) -> Trace:
+    """The trace of states.info[KEY] (then .ATTR... of it), e.g. "ink_work" or "servo.torque"."""
+    key, *attrs = path.split(".")
+
+    def trace(task, states, carry, action):
+        x = states.info[key]
+        for a in attrs:
+            x = getattr(x, a)
+        return x
+
+    return trace
+
+
 def pick_traces(names: Sequence[str]) -> dict[str, Trace]:
-    """The named built-in traces (from TRACES)."""
-    unknown = set(names) - set(TRACES)
+    """The named built-in traces (from TRACES), and "info:KEY[.ATTR]" ones (`info_trace`)."""
+    unknown = {k for k in names if k not in TRACES and not k.startswith(INFO_PREFIX)}
     if unknown:
-        raise ValueError(f"unknown trace(s) {sorted(unknown)}; choose from {sorted(TRACES)}")
-    return {k: TRACES[k] for k in names}
+        raise ValueError(f"unknown trace(s) {sorted(unknown)}; choose from {sorted(TRACES)} or "
+                         f"{INFO_PREFIX}KEY")
+    return {k: TRACES[k] if k in TRACES else info_trace(k[len(INFO_PREFIX):]) for k in names}
 
 
 class Rollout:
