@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import types
 from pathlib import Path
 
 import jax
@@ -23,6 +24,7 @@ import sim  # noqa: F401  (XLA flag before jax initialises)
 from actjax.checkpoint import read_config
 from sim import eval as sim_eval
 from sim.report import EvalOutcomes
+from sim.rollout import pick_traces
 from sim.runs import EvalError, check_compatible, infer_task, resolve_run
 from sim.seeds import EVAL_SEED_OFFSET, RECORD_SEED_LIMIT, SeedError, eval_keys, record_keys
 from sim.tasks import TASKS
@@ -342,3 +344,15 @@ def test_run_groups_give_every_run_its_own_worlds_and_params():
         for _ in range(steps):
             c, alone = toy.step(p, c, {"qpos": qpos[r * n:(r + 1) * n]})
         np.testing.assert_array_equal(action[r * n:(r + 1) * n], alone)
+
+
+def test_info_traces_read_the_task_info():
+    """`info:KEY[.ATTR]` traces (sim.trace records board_wipe's wiping progress with them) read
+    the pre-step state's info; an unknown plain name is refused."""
+    states = types.SimpleNamespace(info={"ink_work": np.arange(3.0),
+                                         "servo": types.SimpleNamespace(torque=np.ones(7))})
+    traces = pick_traces(["info:ink_work", "info:servo.torque"])
+    np.testing.assert_array_equal(traces["info:ink_work"](None, states, None, None), np.arange(3.0))
+    np.testing.assert_array_equal(traces["info:servo.torque"](None, states, None, None), np.ones(7))
+    with pytest.raises(ValueError, match="info:KEY"):
+        pick_traces(["ink_work"])
