@@ -70,3 +70,20 @@ def read_only():
     for folder in made:
         subprocess.run(["chattr", "-R", "-i", str(folder)], capture_output=True)
         subprocess.run(["chmod", "-R", "u+w", str(folder)], check=True)
+
+
+# Test files that share the session's compiled demo rollouts (tests/sim/conftest.py `demos`,
+# about 40 s of XLA:CPU compile per task): with `pytest -n 2 --dist loadgroup` they run in one
+# worker, so no task's demo program is compiled twice.
+_DEMO_FILES = {"test_board_wipe.py", "test_bottle_press.py", "test_cue.py", "test_eval.py",
+               "test_foam_stop.py", "test_options.py", "test_plug_insert.py", "test_sim_record.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per test file (its module-scoped fixtures then run once), and one for the
+    files above. Compiling is mostly one thread, so two workers nearly halve the suite on 2 cores;
+    without -n the marks do nothing."""
+    for item in items:
+        name = item.path.name
+        group = "sim-demos" if name in _DEMO_FILES else str(item.path.relative_to(config.rootpath))
+        item.add_marker(pytest.mark.xdist_group(group))
