@@ -35,7 +35,7 @@
 #                   compilation cache comes back as jax_cache.zip when ≤ 15 MiB (carry it as
 #                   .jax_cache: the next call's compiles become loads).
 #     bash bench/gpu_suite.sh study --out results/study --seeds 0 1 2 --episodes-per-mode 200 \
-#       --steps 8000 --eval-steps 2000 4000 6000 8000 --whole-tasks --chunk-minutes 8.5
+#       --steps 6000 --eval-steps 2000 4000 6000 --whole-tasks --chunk-minutes 8.5
 # Needs two git-ignored wheel folders in the repo root, carried to the device machine:
 #   .wheels      mujoco, mujoco-mjx, tyro at this checkout's installed versions (bench/fetch_device_wheels.sh)
 #   .wheels_ref  lerobot 0.6.1 and the packages its ACT import needs besides the image's torch,
