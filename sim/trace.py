@@ -231,6 +231,8 @@ def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
             n_cells = sf["clean"].shape[1]
             cell_s = ((np.arange(n_cells) + 0.5) / n_cells * 2 - 1) * task.config.stroke_half * 1e3
             axes[1, 0].plot(cell_s, sf["clean"][episode], "o-", ms=3, color=c, label=src, **wide)
+        else:  # the other tasks: how high the tool is (the first panel; two stay empty)
+            axes[0, 0].plot(t, tr["tcp"][episode, :, 2] * 1e3, color=c, label=src, **wide)
         axes[0, 2].plot(t, tr["force"][episode], color=c, label=src, **wide)
         for col, j in enumerate(LAG_JOINTS):
             lag = tr["action"][episode, :, j] - tr["qpos"][episode, :, j]
@@ -250,6 +252,10 @@ def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
                        ylim=(-6, 30))
         axes[1, 0].set(title="cell cleaned (removal work / clean work, capped at 1)",
                        xlabel="cell centre s [mm]", ylim=(-0.05, 1.1))
+    else:
+        axes[0, 0].set(title="TCP height [mm]", xlabel="time [s]")
+        axes[0, 1].set_visible(False)
+        axes[1, 0].set_visible(False)
     if f0 is not None:
         axes[0, 2].axhline(f0, color="grey", lw=0.6, ls=":")
     axes[0, 2].set(title="normal force [N] (dotted: F0)", xlabel="time [s]")
