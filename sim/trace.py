@@ -35,6 +35,7 @@ import numpy as np
 from actjax.cli import UserError, entry_point
 from sim import robot as robot_lib
 from sim.cue import _versions, shift_earlier
+from sim.report import pyplot
 from sim.controllers import policy_controller
 from sim.eval import ProgramCache, evaluate_controller, evaluate_runs
 from sim.record import DemoRunner
@@ -212,10 +213,7 @@ COLORS = {"demo": "k", "replay_follower": "C0", "replay_next": "C9", "act": "C1"
 def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
     """One episode per source overlaid: stroke progress, face height, force, per-cell cleaning,
     and command vs follower / lag on shoulder, elbow, wrist."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     task = make(task_name)
     fig, axes = plt.subplots(3, 3, figsize=(16, 11))
@@ -279,10 +277,7 @@ def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
 def plot_all(task_name: str, data: dict, path: Path) -> Path:
     """Every episode of every source: median and interquartile band over episodes of the stroke
     progress (board_wipe) and the force, and the command - follower lag on the shoulder."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     task = make(task_name)
     panels = (["s"] if task_name == "board_wipe" else []) + ["force", "lag"]
