@@ -84,6 +84,9 @@ def ee_force_x(qpos, effort, model: mujoco.MjModel | None = None) -> np.ndarray:
     so their curves are comparable. qpos/effort: (T, 7) -> (T,), or (N, T, 7) -> (N, T)."""
     m = robot_lib.load_model() if model is None else model
     if np.ndim(qpos) == 3:  # one pass over all N x T steps (the batched pinv amortises best)
+        if np.shape(effort) != np.shape(qpos) or np.shape(qpos)[2] != 7:
+            raise ValueError(f"ee_force_x needs qpos and effort of the same shape (N, T, 7); got "
+                             f"{np.shape(qpos)} and {np.shape(effort)}")
         n, t = np.shape(qpos)[:2]
         return ee_force_x(np.reshape(qpos, (n * t, -1)), np.reshape(effort, (n * t, -1)),
                           m).reshape(n, t)
