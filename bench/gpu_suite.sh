@@ -151,7 +151,10 @@ for part in "${parts[@]}"; do
     # $OUT returns 8 files, 64 MiB in all: gpu.txt, study.log, ≤ 3 parts of results, the cache
     python3 -m sim.pack "$study_out" --out "$OUT" --max-parts 3 2>&1 | tee -a "$OUT/study.log"
     echo "compilation cache: $(du -sm .jax_cache | cut -f1) MiB in $(find .jax_cache -type f | wc -l) files" | tee -a "$OUT/study.log"
-    python3 -m sim.pack .jax_cache --out "$OUT" --max-mib 15 --max-parts 1 2>&1 | tee -a "$OUT/study.log" ;;
+    # the cache is a speed-up, not a result: one that does not fit leaves the call's status alone
+    python3 -m sim.pack .jax_cache --out "$OUT" --max-mib 15 --max-parts 1 2>&1 | tee -a "$OUT/study.log" \
+      || echo "the compilation cache stays behind (more than one 15 MiB part): the next call compiles again" \
+      | tee -a "$OUT/study.log" ;;
   profile:*)
     for dt in $(echo "${part#profile:}" | tr , ' '); do
       step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --out /tmp/profile

@@ -89,6 +89,7 @@ from sim import eval as sim_eval
 from sim import record as sim_record
 from sim import sweep as sim_sweep
 from sim.report import (
+    OPERATOR,
     EvalOutcomes,
     sweep_figure,
     sweep_markdown,
@@ -193,6 +194,14 @@ def dataset_path(args: Args, task: str, demos: int | None = None, config=None) -
     if config is not None and config != TASKS[task].default_config():
         name += "-" + hashlib.sha1(sim_record.task_config_json(config).encode()).hexdigest()[:10]
     return Path(args.data_root) / name
+
+
+def operator_success(path: Path, episodes: int) -> tuple[int, int]:
+    """(successful, counted) of the first `episodes` demonstrations of the dataset at `path`, by
+    each episode's recorded success flag."""
+    store = EpisodeStore.open(path)
+    flags = [store.info(i).get("success") for i in range(min(episodes, len(store)))]
+    return sum(bool(f) for f in flags), len(flags)
 
 
 def run_path(out: Path, task: str, variant: str, seed: int) -> Path:
@@ -749,12 +758,26 @@ def main(argv: list[str] | None = None) -> Path:
     def missing_in(point: Point) -> int:
         return sum(m[0] == str(point.folder) for m in missing)
 
+    def operator_of(point: Point, task: str) -> tuple[int, int] | None:
+        """The operator's success on the point's demonstrations, kept in experiment.json (the
+        results travel without the datasets)."""
+        data = data_of(point, task)
+        known = meta.setdefault("operator_success", {})
+        if str(data) not in known and dataset_ready(data, point.demos, point.configs[task]):
+            known[str(data)] = list(operator_success(data, point.demos))
+        return tuple(known[str(data)]) if str(data) in known else None
+
     sections = []
     for sweep, series in sweeps:
         done = [(value, rolls) for value, point in series if (rolls := collect(point))]
         if done:
-            png = sweep_figure(sweep.field, done, out / f"sweep_{sweep.name}.png")
-            sections.append(f"## Sweep: {sweep.field}\n\n{sweep_markdown(sweep.field, done)}\n"
+            operator = {value: {t: o for t in point.tasks if (o := operator_of(point, t))}
+                        for value, point in series}
+            png = sweep_figure(sweep.field, done, out / f"sweep_{sweep.name}.png", operator=operator)
+            sections.append(f"## Sweep: {sweep.field}\n\n"
+                            f"{sweep_markdown(sweep.field, done, operator=operator)}\n"
+                            f"The {OPERATOR} row: the scripted operator's own success on the point's "
+                            "recorded demonstrations; where it fails there is nothing to imitate.\n\n"
                             f"![sweep {sweep.field}]({png.name})")
     for _, series in sweeps:
         for _, point in series:

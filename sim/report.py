@@ -336,9 +336,25 @@ def paper_markdown(rows: Sequence[Row]) -> str:
 # ------------------------------------------------------------------------------ sweeps
 
 
-def sweep_rows(points: Sequence[tuple[str, Sequence[EvalOutcomes]]], metric: str = "success"
-               ) -> list[tuple[str, Row]]:
-    """(value label, pooled row) per swept value, task and variant: success over every mode."""
+# The row of a sweep table that holds the scripted operator's own success on the point's
+# recorded demonstrations: a swept physics the operator cannot do leaves nothing to imitate, and
+# the policies' rates there say nothing about the cue.
+OPERATOR = "operator (demos)"
+
+# label -> task -> (successful, recorded) demonstrations of that point's dataset
+OperatorSuccess = Mapping[str, Mapping[str, tuple[int, int]]]
+
+
+def operator_row(task: str, successes: int, n: int) -> Row:
+    """The operator's success over its `n` demonstrations of `task`, as a sweep row."""
+    return Row(task, OPERATOR, ALL_MODES, "success", successes, n, successes / n,
+               *wilson_interval(successes, n))
+
+
+def sweep_rows(points: Sequence[tuple[str, Sequence[EvalOutcomes]]], metric: str = "success",
+               operator: OperatorSuccess | None = None) -> list[tuple[str, Row]]:
+    """(value label, pooled row) per swept value, task and variant: success over every mode;
+    with `operator`, each point's demonstrations' success as the OPERATOR row of its tasks."""
     out = []
     for label, outcomes in points:
         rows = summarize(outcomes)
@@ -346,12 +362,16 @@ def sweep_rows(points: Sequence[tuple[str, Sequence[EvalOutcomes]]], metric: str
             row = _find_row(rows, task, variant, ALL_MODES, metric)
             if row is not None:
                 out.append((label, row))
+        for task, (k, n) in (operator or {}).get(label, {}).items():
+            out.append((label, operator_row(task, k, n)))
     return out
 
 
-def sweep_markdown(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]]) -> str:
-    """Per task: one row per variant, one column per swept value of `field`."""
-    rows = sweep_rows(points)
+def sweep_markdown(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]],
+                   operator: OperatorSuccess | None = None) -> str:
+    """Per task: one row per variant (and the operator's, with `operator`), one column per swept
+    value of `field`."""
+    rows = sweep_rows(points, operator=operator)
     labels = [label for label, _ in points]
     lines = []
     for task in dict.fromkeys(r.task for _, r in rows):
@@ -367,11 +387,13 @@ def sweep_markdown(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes
 
 
 def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]],
-                 path: str | Path, numeric: bool = False) -> Path:
+                 path: str | Path, numeric: bool = False,
+                 operator: OperatorSuccess | None = None) -> Path:
     """Success (Wilson 95 % bars) per variant against the swept value, one panel per task;
-    `numeric`: the labels are numbers (training steps), placed at their values."""
+    `numeric`: the labels are numbers (training steps), placed at their values; `operator`: the
+    demonstrations' success as a dashed black line."""
     plt = pyplot()
-    rows = sweep_rows(points)
+    rows = sweep_rows(points, operator=operator)
     labels = [label for label, _ in points]
     at = [float(label) for label in labels] if numeric else list(range(len(labels)))
     gap = min(np.diff(at), default=1.0)  # the variants' markers sit side by side within it
@@ -388,7 +410,8 @@ def sweep_figure(field: str, points: Sequence[tuple[str, Sequence[EvalOutcomes]]
             rs = [by[lab] for lab in labels if lab in by]
             rate = np.array([r.rate for r in rs]) * 100
             err = np.array([[r.rate - r.lo for r in rs], [r.hi - r.rate for r in rs]]) * 100
-            ax.errorbar(xs, rate, yerr=err, marker="o", capsize=3, label=v)
+            style = dict(color="black", linestyle="--", marker="s") if v == OPERATOR else {}
+            ax.errorbar(xs, rate, yerr=err, **{"marker": "o", **style}, capsize=3, label=v)
         ax.set_xticks(at, labels)
         ax.set_xlabel(field)
         ax.set_ylim(-2, 102)

@@ -42,7 +42,9 @@ from sim.record import DemoRunner
 from sim.rollout import pick_traces
 from sim.runs import check_run, load_policy
 from sim.seeds import eval_keys
-from sim.tasks import make
+from sim import sweep as sim_sweep
+from sim.tasks import TASKS
+from sim.tasks.base import ContactTask
 
 # what every source records (sim.rollout trace names); the demo's own names are DemoRunner's
 BASE = ("action", "qpos", "effort", "tcp", "force")
@@ -82,14 +84,15 @@ def demo_lag(demo: dict, f0: float) -> np.ndarray:
     return np.concatenate([lag[:6], [0.0]]).astype(np.float32)
 
 
-def collect(task_name: str, run_dirs: Sequence[str | Path], episodes: int, seed: int = 0,
+def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, seed: int = 0,
             lead_offset: bool = False, progress=print) -> dict[str, dict[str, np.ndarray]]:
     """source -> {"traces": {name: (N, T, ...)}, "metrics": {name: (N,)}, "modes": (N,)} for the
     demo, the two replays and every run (named by its variant), all in the worlds of
     eval_keys(seed, episodes). `lead_offset`: also every follower-target run with the demos'
     mean lag (`demo_lag`) added to its commands ("<variant>+lag", LeadOffset), a counterfactual:
-    the lead a follower target lacks."""
-    task = make(task_name)
+    the lead a follower target lacks. The policies run in `task`'s physics, whatever they were
+    trained in (a counterfactual where the two differ)."""
+    task_name = task.name
     info = tuple(f"info:{k}" for k in INFO_KEYS.get(task_name, ()))
     names = BASE + info
     worlds = eval_keys(seed, episodes)
@@ -151,10 +154,10 @@ def stroke_frame(task, tr: dict) -> dict[str, np.ndarray]:
     return {"s": s, "height": height, "clean": clean}
 
 
-def summarize(task_name: str, data: dict) -> dict:
+def summarize(task: ContactTask, data: dict) -> dict:
     """Per source, means over episodes (and per hidden mode): success, force while bearing,
     leader-follower lag per joint while bearing, stroke progress, time of first contact."""
-    task = make(task_name)
+    task_name = task.name
     f0 = getattr(task.config, "ink_force_floor", 1.0)
     out = {}
     for src, d in data.items():
@@ -210,12 +213,12 @@ COLORS = {"demo": "k", "replay_follower": "C0", "replay_next": "C9", "act": "C1"
           "act_o": "C2", "act_o_tau": "C4", "act_o+lag": "C6", "act_o_tau+lag": "C8"}
 
 
-def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
+def plot(task: ContactTask, data: dict, episode: int, path: Path) -> Path:
     """One episode per source overlaid: stroke progress, face height, force, per-cell cleaning,
     and command vs follower / lag on shoulder, elbow, wrist."""
     plt = pyplot()
 
-    task = make(task_name)
+    task_name = task.name
     fig, axes = plt.subplots(3, 3, figsize=(16, 11))
     t = np.arange(task.episode_steps) * DT
     f0 = getattr(task.config, "ink_force_floor", None)
@@ -274,12 +277,12 @@ def plot(task_name: str, data: dict, episode: int, path: Path) -> Path:
     return path
 
 
-def plot_all(task_name: str, data: dict, path: Path) -> Path:
+def plot_all(task: ContactTask, data: dict, path: Path) -> Path:
     """Every episode of every source: median and interquartile band over episodes of the stroke
     progress (board_wipe) and the force, and the command - follower lag on the shoulder."""
     plt = pyplot()
 
-    task = make(task_name)
+    task_name = task.name
     panels = (["s"] if task_name == "board_wipe" else []) + ["force", "lag"]
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5))
     t = np.arange(task.episode_steps) * DT
@@ -309,6 +312,12 @@ def plot_all(task_name: str, data: dict, path: Path) -> Path:
     return path
 
 
+def build_task(task_name: str, task_set: Sequence[str] = ()) -> ContactTask:
+    """The task with the FIELD=VALUE settings of `task_set` (sim.sweep) applied to its config."""
+    return TASKS[task_name](sim_sweep.task_config(
+        task_name, [sim_sweep.split_assignment(a, "--task-set") for a in task_set]))
+
+
 @dataclasses.dataclass
 class Args:
     """Traces of the operator, follower replays and trained policies in the same worlds."""
@@ -328,6 +337,9 @@ class Args:
     lead_offset: bool = False
     """Also run each follower-target policy with the demos' mean lag added to its commands
     (a counterfactual; one more compile per model config)."""
+    task_set: tuple[str, ...] = ()
+    """FIELD=VALUE settings of the task config (sim.sweep), e.g. servo.position_p_gain=400: the
+    physics of a swept study point, for the demos, the replays and the policies alike."""
     out: str = "runs/trace"
 
 
@@ -343,9 +355,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if len(tasks) != 1:
         raise TraceError(f"give runs of one task or --task (got {sorted(tasks) or 'none'})")
     task_name = tasks.pop()
+    task = build_task(task_name, args.task_set)
     if not 1 <= args.episodes * max(1, len(args.runs)) <= MAX_WORLDS:
         raise TraceError(f"--episodes × runs must be in [1, {MAX_WORLDS}] on a CPU")
-    data = collect(task_name, args.runs, args.episodes, args.seed, lead_offset=args.lead_offset,
+    data = collect(task, args.runs, args.episodes, args.seed, lead_offset=args.lead_offset,
                    progress=console.print)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -355,14 +368,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
         hit = np.flatnonzero(modes == args.mode)
         episode = int(hit[0]) if len(hit) else 0
     summary = {"meta": {**_versions(), "args": dataclasses.asdict(args), "episode_plotted": episode},
-               "sources": summarize(task_name, data)}
+               "sources": summarize(task, data)}
     (out / f"trace_{task_name}.json").write_text(json.dumps(summary, indent=1))
     np.savez_compressed(out / f"trace_{task_name}.npz", **{
         f"{src}/{part}/{k}": np.asarray(v) for src, d in data.items()
         for part in ("traces", "metrics") for k, v in d[part].items()},
         **{f"{src}/modes": d["modes"] for src, d in data.items()})
-    fig = plot(task_name, data, episode, out / f"trace_{task_name}.png")
-    plot_all(task_name, data, out / f"trace_{task_name}_all.png")
+    fig = plot(task, data, episode, out / f"trace_{task_name}.png")
+    plot_all(task, data, out / f"trace_{task_name}_all.png")
     console.print_json(json.dumps(summary["sources"]))
     console.print(f"traces in {out}/: {fig.name}, trace_{task_name}.json, trace_{task_name}.npz")
     return summary

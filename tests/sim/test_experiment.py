@@ -27,7 +27,7 @@ from sim.experiment import (
     saved_rollouts,
     task_estimate,
 )
-from sim.report import EvalOutcomes
+from sim.report import OPERATOR, EvalOutcomes
 
 
 def _finished_run(tmp_path, episodes=4):
@@ -249,6 +249,12 @@ def test_the_study_report_has_spread_paper_sweep_and_provenance(chain):
         assert part in md, part
     assert (b / "sweep_demos.png").stat().st_size > 0 and (b / "foam_force.png").exists()
     assert "| act |" in (b / "sweeps" / "demos-3" / "results.md").read_text()
+    # the operator's own success on each point's demos, counted from the recorded episodes
+    operator = json.loads((b / "experiment.json").read_text())["operator_success"]
+    assert sorted(n for _, n in operator.values()) == [3, 4]
+    row = [line for line in md.splitlines() if line.startswith(f"| {OPERATOR} |")][0]
+    for (k, n) in operator.values():
+        assert f"({n})" in row and k <= n
     for run in (b / "runs").iterdir():
         assert {"metrics.jsonl", "best.json", "config.json"} <= {p.name for p in run.iterdir()}
 

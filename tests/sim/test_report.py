@@ -8,6 +8,7 @@ import pytest
 
 from sim.paper import PAPER_TABLE
 from sim.report import (
+    OPERATOR,
     EvalOutcomes,
     equilibrium_errors,
     markdown_table,
@@ -192,6 +193,16 @@ def test_sweep_table_and_figure_against_the_swept_value(tmp_path):
     assert "10% [3, 30] (20)" in act and "40% [22, 61] (20)" in act
     png = sweep_figure("servo.position_p_gain", points, tmp_path / "sweep.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_sweep_shows_where_the_operator_itself_fails():
+    """A swept physics the scripted operator cannot do (0 of 50 demos) leaves the policies nothing
+    to imitate: the table says so beside their rates, and a value without a dataset shows a dash."""
+    points = [("400", [_bottle("act", 0, 0)]), ("800", [_bottle("act", 9, 9)])]
+    md = sweep_markdown("servo.position_p_gain", points,
+                        operator={"400": {"bottle_press": (0, 50)}})
+    row = [line for line in md.splitlines() if line.startswith(f"| {OPERATOR} |")][0]
+    assert row == f"| {OPERATOR} | 0% [0, 7] (50) | — |"
 
 
 def test_force_traces_are_kept_in_half_precision(tmp_path):

@@ -63,7 +63,7 @@ def main(run_dir: str, trace_npz: str, out_json: str) -> dict:
                                 show_progress=False, programs=cache, program_key="offset")
         modes = np.array([list(task.mode_names).index(mm) for mm in r.outcomes.modes])
         data = {name: {"traces": r.traces, "metrics": dict(r.outcomes.success), "modes": modes}}
-        row = summarize("board_wipe", data)[name]
+        row = summarize(task, data)[name]
         row["final_s_mm"] = np.round(stroke_frame(task, r.traces)["s"][:, -1] * 1e3).tolist()
         row["offset_rad"] = off.tolist()
         row["tcp_offset_mm"] = (dx[:3] * 1e3).tolist()
