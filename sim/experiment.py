@@ -72,6 +72,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -376,11 +377,25 @@ def eval_estimate(known: list[dict], task: str, default: float, first: bool = Tr
 
 
 def task_estimate(known: list[dict], task: str, record: bool, jobs: int, defaults: dict,
-                  evals: int = 1) -> float:
+                  evals: int = 1, this_chunk: Sequence[dict] = (),
+                  warm_jobs: Sequence[Sequence[str]] = ()) -> float:
     """A whole task's time (--whole-tasks): the longest whole task before (of this task, else of
     any), plus a recording where that one had none; else the sum of its pieces' estimates
-    (`evals` evaluation calls: the table's checkpoint and the --eval-steps)."""
+    (`evals` evaluation calls: the table's checkpoint and the --eval-steps).
+
+    `this_chunk`: the work this chunk (one process) has done. Where it already did this task (another
+    study point: its swept physics needs a new evaluation program, but a train step, whose shapes
+    the physics does not change, is compiled for a job of the same variants × seeds), that whole
+    task less the compiles of its training jobs that are in `warm_jobs` (this task's jobs, each the
+    sorted variants of its runs) is the estimate."""
     rec = estimate(known, "record", task, defaults["record"]) if record else 0.0
+    warm = [e["seconds"] + (0.0 if e.get("recorded") else rec)
+            - sum(t.get("compile_s", 0.0) for t in this_chunk if t.get("kind") == "train"
+                  and t.get("task") == task and t.get("point") == e.get("point")
+                  and sorted(v for v, _ in t.get("runs", ())) in [sorted(j) for j in warm_jobs])
+            for e in this_chunk if e.get("kind") == "task" and e.get("task") == task]
+    if warm:
+        return max(warm)
     whole = [e for e in known if e.get("kind") == "task"]
     whole = [e for e in whole if e.get("task") == task] or whole
     if whole:
@@ -639,7 +654,8 @@ def main(argv: list[str] | None = None) -> Path:
         calls = evaluation_calls(todo, pending, args.table_checkpoint, steps)
         if args.whole_tasks:
             need = task_estimate(history + chunk["work"], task, need_record, len(jobs), defaults,
-                                 evals=len(calls))
+                                 evals=len(calls), this_chunk=chunk["work"],
+                                 warm_jobs=[[v for v, _ in j.runs] for j in jobs])
             if not clock.fits(need):
                 return f"{where} (≈ {need:.0f} s) may not fit the {clock.left():.0f} s left"
         if need_record:

@@ -137,6 +137,18 @@ def test_a_chunk_starts_work_only_while_its_estimate_fits_and_names_the_next_chu
     # more evaluation calls (--eval-steps): the first compiles, the others reuse its program
     assert task_estimate([], "foam_stop", True, 2, defaults, evals=3) == 60 + 2 * 60 + 3 * 90
     assert task_estimate(history[:4], "board_wipe", False, 0, defaults, evals=3) == 500 + 2 * 4
+    # a second point of a task in one chunk (a sweep): its train steps of the same variants are
+    # compiled already, so that task's time less their compiles; other variants compile again
+    chunk = [{"kind": "train", "task": "board_wipe", "point": "p=400", "compile_s": 60.0,
+              "runs": [["act", 0], ["act_o", 0]]},
+             {"kind": "train", "task": "board_wipe", "point": "p=400", "compile_s": 20.0,
+              "runs": [["act_o_tau", 0]]},
+             {"kind": "task", "task": "board_wipe", "point": "p=400", "seconds": 230.0,
+              "recorded": True}]
+    assert task_estimate(history + chunk, "board_wipe", True, 2, defaults, this_chunk=chunk,
+                         warm_jobs=[["act_o", "act"], ["act_o_tau"]]) == 150.0
+    assert task_estimate(history + chunk, "board_wipe", True, 1, defaults, this_chunk=chunk,
+                         warm_jobs=[["act_tau"]]) == 230.0
     cmd = next_command(["--tasks", "foam_stop", "--seeds", "0", "1"], tmp_path / "res")
     assert cmd == f"python -m sim.experiment --tasks foam_stop --seeds 0 1 --out {tmp_path / 'res'}"
     assert next_command(["--out", "x"], tmp_path) == "python -m sim.experiment --out x"
