@@ -30,6 +30,7 @@ SIM_TASK_ENV_STATE_DIM = {
     "bottle_press": 3,  # bottle x, y, yaw
     "board_wipe": 3,  # board x, y, yaw
     "plug_insert": 4,  # socket x, y, yaw, plug tilt
+    "bottle_press_hidden_pose": 3,  # bottle_press's, read as zeros: only a camera sees the bottle
 }
 
 # Tasks whose small recorded dataset ships in data/examples/<task>.

@@ -34,7 +34,7 @@ def register(task_class: type[ContactTask]) -> type[ContactTask]:
 
 
 for _task in (foam_stop.FoamStop, bottle_press.BottlePress, board_wipe.BoardWipe,
-              plug_insert.PlugInsert):
+              plug_insert.PlugInsert, bottle_press.BottlePressHiddenPose):
     register(_task)
 
 # The registered names as a type: tyro CLIs offer them as choices (`--task {board_wipe,...}`).

@@ -18,7 +18,8 @@ A task subclasses `ContactTask`, is registered once in `sim.tasks` and fills in 
                                                 (see `place_bodies`)
   env_state(data, info) -> (E,)                 only what a camera could give; its first three
                                                 entries are the object's planar pose (x, y, yaw),
-                                                which `TaskConfig.pose_noise_*` perturb
+                                                which `TaskConfig.pose_noise_*` perturb and
+                                                `TaskConfig.observe_pose=False` hides (zeros)
   update_task(data, info) -> info               running quantities after each control step
   task_metrics(data, info) -> dict              must contain "success" (bool) for the episode so far;
                                                 every boolean "success*" metric is a success rate
@@ -81,6 +82,13 @@ class TaskConfig:
     # -> (0.003, 0.017) per episode, (0.001, 0.005) per step (judgement, not measured on a camera).
     pose_noise_episode: tuple[float, float] = (0.003, 0.017)
     pose_noise_step: tuple[float, float] = (0.001, 0.005)
+    # False: env_state's planar pose (its first three entries) reads as zeros whatever the world,
+    # so a policy can tell where the object is only from its cameras (issue 17: the task variant
+    # where vision is necessary, e.g. sim.tasks.bottle_press's `bottle_press_hidden_pose`). The
+    # scripted operator, a person looking at the scene, still sees it: obs["operator_env_state"]
+    # is what env_state would have been (camera-like error included). The physics, the operator
+    # and every random draw are those of observe_pose=True: only env_state differs.
+    observe_pose: bool = True
 
     def __post_init__(self):
         if min(self.pose_noise_episode + self.pose_noise_step) < 0:
@@ -201,12 +209,16 @@ class ContactTask:
 
     def _observe(self, data: mjx.Data, info: dict, rng) -> dict[str, jax.Array]:
         scfg = self.config.servo
+        seen = self._noisy_pose(self.env_state(data, info), info, rng).astype(jnp.float32)
         obs = {
             "qpos": servo_lib.quantize_position(scfg, self.robot.qpos(data)).astype(jnp.float32),
             "qvel": servo_lib.quantize_velocity(scfg, self.robot.qvel(data)).astype(jnp.float32),
             "effort": servo_lib.effort_reading(scfg, info["servo"].torque, rng).astype(jnp.float32),
-            "env_state": self._noisy_pose(self.env_state(data, info), info, rng).astype(jnp.float32),
+            "env_state": seen,
         }
+        if not self.config.observe_pose:  # a constant pose for the policy, the view for the operator
+            obs["env_state"] = seen.at[:3].set(0.0)
+            obs["operator_env_state"] = seen
         obs.update(self.images(data))
         return obs
 

@@ -133,7 +133,7 @@ class BoardWipeTeleop(teleop_lib.ScriptedTeleop):
                 "wipe_speed": teleop_lib.draw(r2, c.wipe_speed)}
 
     def _stroke(self, obs):
-        x, y, yaw = obs["env_state"][0], obs["env_state"][1], obs["env_state"][2]
+        x, y, yaw = self.scene_view(obs)[:3]
         return jnp.stack([x, y]), jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
 
     def plan(self, obs, ts):

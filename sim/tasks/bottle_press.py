@@ -9,6 +9,13 @@ is not observable except through the arm's response.
 Success: stiff -> the contact force never exceeded `max_force`, the compression stayed below
 `stiff_max_compression` and the TCP ended at least `retreat_height` above the cap top;
 soft -> the bottle was collapsed to `collapse_depth` without exceeding `max_force`.
+
+`bottle_press_hidden_pose` (issue 17's task where vision is necessary) is this task with
+`observe_pose=False`: env_state reads (0, 0, 0) whatever the bottle's pose, so a policy can find
+the bottle only through a camera; the world, the operator (who still sees the bottle) and every
+random draw are bottle_press's, so its demonstrations are bottle_press's with env_state zeroed. The
+pose range is bottle_press's own (x ±4 cm, y ±6 cm against a 6 cm wide cap: a trajectory that
+ignores the pose misses the cap in most episodes), not widened for the camera's sake.
 """
 
 from __future__ import annotations
@@ -87,7 +94,8 @@ class BottlePressTeleop(teleop.ScriptedTeleop):
 
     def plan(self, obs, ts):
         c, p, dt, tc = self.config, ts.params, self.dt, self.task.config
-        above = jnp.stack([obs["env_state"][0], obs["env_state"][1],
+        view = self.scene_view(obs)
+        above = jnp.stack([view[0], view[1],
                            jnp.float32(tc.top + c.approach_clearance)])
         up = jnp.array([0.0, 0.0, 1.0], jnp.float32)
         ph = ts.phase
@@ -164,3 +172,15 @@ class BottlePress(base.ContactTask):
         return {"success": jnp.where(soft, ok_soft, ok_stiff), "force": info["force"],
                 "max_force": info["max_force"], "compression": self.compression(data),
                 "max_compression": info["max_compression"], "retreated": retreated}
+
+
+class BottlePressHiddenPose(BottlePress):
+    """bottle_press with the bottle's pose hidden from env_state (module docstring)."""
+
+    name = "bottle_press_hidden_pose"
+    # observation keys beyond the architecture's four, for the scripted operator only
+    operator_obs = {"operator_env_state": (BottlePress.env_state_dim,)}
+
+    @classmethod
+    def default_config(cls) -> BottlePressConfig:
+        return dataclasses.replace(super().default_config(), observe_pose=False)

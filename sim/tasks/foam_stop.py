@@ -79,7 +79,8 @@ class FoamStopTeleop(teleop.ScriptedTeleop):
     def plan(self, obs, ts):
         c, p, dt = self.config, ts.params, self.dt
         z_above = max(self.task.config.heights) + c.approach_clearance
-        above = jnp.stack([obs["env_state"][0], obs["env_state"][1], jnp.float32(z_above)])
+        view = self.scene_view(obs)
+        above = jnp.stack([view[0], view[1], jnp.float32(z_above)])
         down = jnp.array([0.0, 0.0, 1.0], jnp.float32)
         ph = ts.phase
         # the descent begins after the hover, with the follower at rest

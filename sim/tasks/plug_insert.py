@@ -299,7 +299,7 @@ class PlugInsertTeleop(teleop_lib.ScriptedTeleop):
         c, p = self.config, ts.params
         dt = self.dt
         # a still socket looks still: the operator's estimate is the mean of every frame seen
-        scene = p["scene"] + (obs["env_state"][:3] - p["scene"]) / (ts.tick + 1).astype(jnp.float32)
+        scene = p["scene"] + (self.scene_view(obs)[:3] - p["scene"]) / (ts.tick + 1).astype(jnp.float32)
         center = scene[:2]
         u = jnp.stack([jnp.cos(scene[2]), jnp.sin(scene[2])])  # socket x axis: the lean direction
         lean_hist, tilt, tilt_rate = self.seen_lean(obs, ts)  # the operator watches the plug (not env_state)

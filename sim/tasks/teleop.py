@@ -4,14 +4,15 @@
 `cmd, ts = teleop.step(obs, ts)` (jit/vmap/scan-able). The operator moves a Cartesian TCP target
 (waypoints at speeds and reaction delays drawn per episode); the leader joints are its tool-down IK.
 It sees only what a person watching the follower sees: the follower's pose (forward kinematics of
-the observed qpos, velocity over a short window) and the object's planar pose (env_state). It never
+the observed qpos, velocity over a short window) and the object's planar pose (`scene_view(obs)`:
+env_state, or obs["operator_env_state"] where the task hides the pose from the policy). It never
 reads effort and never writes the follower: the follower tracks the leader through its servos, so
 any lag under contact, and the effort cue, come from the physics.
 
 Task scripts live next to their task (e.g. `sim/tasks/foam_stop.py`), subclass `ScriptedTeleop`,
 implement `plan(obs, ts) -> ts` (update `ts.tcp`, `ts.gripper`, `ts.phase`, ...) and are named by
 their task's `teleop_class`. Helpers: `follower_tcp`, `follower_velocity`, `follower_seen`,
-`follower_at_rest`, `watch_descent`, `start_watch` + `watch_own_descent` (a stall judged by the
+`follower_at_rest`, `scene_view`, `watch_descent`, `start_watch` + `watch_own_descent` (a stall judged by the
 follower's own descent, not by a ratio to the leader's speed: it holds whatever the servo law's
 lag and sag), `hover_then_watch` (both, after a hover), `lift_until_seen`, `enter`,
 `move_toward`.
@@ -149,6 +150,13 @@ class ScriptedTeleop:
         raise NotImplementedError(f"{type(self).__name__} must implement plan(obs, ts)")
 
     # framework ----------------------------------------------------------
+    @staticmethod
+    def scene_view(obs) -> jax.Array:
+        """What the operator sees of the scene, env_state's layout: env_state itself, or the view
+        a task that hides the object's pose from the policy keeps for the operator
+        (TaskConfig.observe_pose=False: obs["operator_env_state"])."""
+        return obs.get("operator_env_state", obs["env_state"])
+
     def follower_tcp(self, obs) -> jax.Array:
         return self.kin.fk(obs["qpos"])[0]
 

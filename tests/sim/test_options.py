@@ -13,7 +13,7 @@ from conftest import reset_keys
 import sim  # noqa: F401  (XLA flag before jax initialises)
 from sim import servo
 from sim.tasks import TASKS, make
-from sim.tasks.teleop import EXACT_OPERATOR
+from sim.tasks.teleop import EXACT_OPERATOR, ScriptedTeleop
 
 
 def _resets(task):
@@ -91,7 +91,7 @@ def test_the_defaults_are_the_realistic_settings():
 def test_exact_pose_gives_the_true_pose(name, resets):
     _, exact = resets(name)  # EXACT_POSE resets (the session's, compiled once)
     assert "pose_error" not in exact.info
-    pose = np.asarray(exact.obs["env_state"])[:, :3]
+    pose = np.asarray(ScriptedTeleop.scene_view(exact.obs))[:, :3]  # env_state, or the operator's
     np.testing.assert_array_equal(pose, np.asarray(exact.info["pose"]))  # EXACT_POSE: the exact pose
 
 
@@ -154,3 +154,50 @@ def test_operator_variation_is_on_by_default_and_draws_per_episode():
     assert 0 < np.abs(diff[:6]).max() < 0.1
     with pytest.raises(ValueError, match="view_delay_s"):
         task.make_teleop(view_delay_s=(0.3, 0.1))
+
+
+# ------------------------------------------------------- the pose hidden from the policy (issue 17)
+def test_hidden_pose_env_state_is_constant_while_the_world_varies(resets):
+    """bottle_press_hidden_pose: env_state says nothing of the bottle (zeros in every world), the
+    bottle still moves from world to world, and the operator's view is bottle_press's env_state."""
+    _, seen = resets("bottle_press")
+    task, hidden = resets("bottle_press_hidden_pose")
+    assert task.config.observe_pose is False and make("bottle_press").config.observe_pose is True
+    env = np.asarray(hidden.obs["env_state"])
+    np.testing.assert_array_equal(env, np.zeros_like(env))
+    pose = np.asarray(hidden.info["pose"])
+    assert (pose.std(0) > [0.02, 0.03, 0.25]).all()  # x ±4 cm, y ±6 cm, yaw ±0.5 uniform
+    np.testing.assert_array_equal(pose, np.asarray(seen.info["pose"]))  # the same worlds
+    np.testing.assert_array_equal(np.asarray(hidden.obs["operator_env_state"]),
+                                  np.asarray(seen.obs["env_state"]))
+    assert "operator_env_state" not in seen.obs
+
+
+def test_hidden_pose_is_recorded_in_the_dataset(tmp_path):
+    """The dataset's task config (sim.record's meta.source) carries observe_pose, and its task name
+    is the hidden variant, so training and sim.eval (the task from the config name) agree on it."""
+    import json
+
+    from actjax.config import get_config
+    from actjax.dataset import DatasetMeta, EpisodeStore
+    from sim import record as sim_record
+    from sim.runs import infer_task
+
+    task = make("bottle_press_hidden_pose")
+    meta = DatasetMeta(fps=50.0, task=task.name, env_state_dim=task.env_state_dim,
+                       source=sim_record._SOURCE + sim_record.task_config_json(task.config))
+    EpisodeStore.create(tmp_path / "ds", meta)
+    back = EpisodeStore.open(tmp_path / "ds").meta
+    assert json.loads(sim_record.recorded_task_config(back))["observe_pose"] is False
+    for suffix in ("", "_cam"):
+        assert infer_task(get_config(f"{back.task}_act_tau{suffix}"), None) == "bottle_press_hidden_pose"
+
+
+@pytest.mark.slow
+def test_hidden_pose_demos_are_bottle_press_demos(demos):
+    """Hiding the pose changes env_state only: the same keys give bottle_press's episodes."""
+    seen, hidden = demos("bottle_press"), demos("bottle_press_hidden_pose")
+    for k in ("leader_qpos", "follower_qpos", "follower_effort"):
+        np.testing.assert_array_equal(hidden["traj"][k], seen["traj"][k], err_msg=k)
+    np.testing.assert_array_equal(hidden["metrics"]["success"], seen["metrics"]["success"])
+    assert not np.asarray(hidden["traj"]["env_state"]).any()
