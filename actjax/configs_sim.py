@@ -19,7 +19,9 @@ tokens), random init with frozen BatchNorm, so ImageNet weights load with
 `--model.backbone-weights PATH` (converted by actjax.convert). They keep env_state (the pose a
 camera would give; in Foam Stop the block is invisible by design, sim/assets/scene_foam_stop.xml).
 Their datasets: `python -m sim.record --task <task> --cameras cam_high --image-size 64x96
---out data/sim/<task>_cam`.
+--out data/sim/<task>_cam`. `bottle_press_hidden_pose` (sim.tasks.bottle_press) is bottle_press
+with env_state reading zeros: its `_cam` configs must find the bottle in the image, its state-only
+ones cannot find it at all (the control); docs/results/cam-2026-12-23 compares them.
 """
 
 from __future__ import annotations
