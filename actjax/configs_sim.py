@@ -19,7 +19,9 @@ tokens), random init with frozen BatchNorm, so ImageNet weights load with
 `--model.backbone-weights PATH` (converted by actjax.convert). They keep env_state (the pose a
 camera would give; in Foam Stop the block is invisible by design, sim/assets/scene_foam_stop.xml).
 Their datasets: `python -m sim.record --task <task> --cameras cam_high --image-size 64x96
---out data/sim/<task>_cam`.
+--out data/sim/<task>_cam`. `bottle_press_hidden_pose` (sim.tasks.bottle_press) is bottle_press
+with env_state reading zeros: its `_cam` configs must find the bottle in the image, its state-only
+ones cannot find it at all (the control); docs/results/cam-2026-12-23 compares them.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ SIM_TASK_ENV_STATE_DIM = {
     "bottle_press": 3,  # bottle x, y, yaw
     "board_wipe": 3,  # board x, y, yaw
     "plug_insert": 4,  # socket x, y, yaw, plug tilt
+    "bottle_press_hidden_pose": 3,  # bottle_press's, read as zeros: only a camera sees the bottle
 }
 
 # Tasks whose small recorded dataset ships in data/examples/<task>.
