@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import logging
 import sys
 import tempfile
 import time
@@ -455,7 +454,6 @@ def output_dir(args: Args, run_dir: Path, task: str) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> EvalResult:
     args = tyro.cli(Args, args=argv)
-    logging.getLogger("absl").setLevel(logging.ERROR)  # orbax's read-only notices
     if args.episodes < 1:
         raise EvalError(f"--episodes must be >= 1 (got {args.episodes})")
     check_eval_seed(args.seed)
