@@ -389,10 +389,15 @@ def task_estimate(known: list[dict], task: str, record: bool, jobs: int, default
     task less the compiles of its training jobs that are in `warm_jobs` (this task's jobs, each the
     sorted variants of its runs) is the estimate."""
     rec = estimate(known, "record", task, defaults["record"]) if record else 0.0
-    warm = [e["seconds"] + (0.0 if e.get("recorded") else rec)
-            - sum(t.get("compile_s", 0.0) for t in this_chunk if t.get("kind") == "train"
-                  and t.get("task") == task and t.get("point") == e.get("point")
-                  and sorted(v for v, _ in t.get("runs", ())) in [sorted(j) for j in warm_jobs])
+    reused = {tuple(sorted(job)) for job in warm_jobs}
+
+    def compiled_before(point: str) -> float:
+        """The compiles of `point`'s training jobs that this task's jobs reuse."""
+        return sum(t.get("compile_s", 0.0) for t in this_chunk
+                   if t.get("kind") == "train" and t.get("task") == task and t.get("point") == point
+                   and tuple(sorted(v for v, _ in t.get("runs", ()))) in reused)
+
+    warm = [e["seconds"] + (0.0 if e.get("recorded") else rec) - compiled_before(e.get("point"))
             for e in this_chunk if e.get("kind") == "task" and e.get("task") == task]
     if warm:
         return max(warm)

@@ -120,6 +120,9 @@ class ContactTask:
     mode_key: ClassVar[str] = "mode"  # info key of the hidden mode (int), label name in datasets
     mode_names: ClassVar[tuple[str, ...]] = ("none",)
     config_class: ClassVar[type] = TaskConfig
+    # Observation keys beyond the architecture's four that only the scripted operator reads (e.g.
+    # plug_insert's "plug_lean"); an instance with observe_pose=False adds "operator_env_state".
+    operator_obs: ClassVar[dict[str, tuple[int, ...]]] = {}
 
     def __init__(self, config: TaskConfig | None = None):
         self.config = self.default_config() if config is None else config
@@ -142,6 +145,8 @@ class ContactTask:
         self._start_gravity = self._gravity_torque(np.asarray(self.start_command(None)))
         self.n_substeps = int(round(cfg.ctrl_dt / cfg.sim_dt))
         self.episode_steps = int(round(cfg.episode_seconds / cfg.ctrl_dt))
+        if not cfg.observe_pose:  # whichever task hides the pose, its operator keeps the view
+            self.operator_obs = {**self.operator_obs, "operator_env_state": (self.env_state_dim,)}
 
     # ------------------------------------------------------------------ hooks
     @classmethod

@@ -178,8 +178,6 @@ class BottlePressHiddenPose(BottlePress):
     """bottle_press with the bottle's pose hidden from env_state (module docstring)."""
 
     name = "bottle_press_hidden_pose"
-    # observation keys beyond the architecture's four, for the scripted operator only
-    operator_obs = {"operator_env_state": (BottlePress.env_state_dim,)}
 
     @classmethod
     def default_config(cls) -> BottlePressConfig:

@@ -9,7 +9,7 @@ def check_reset_step_shapes(task, states):
     """Jitted (vmapped) reset: observation keys, shapes and dtypes (ARCHITECTURE observation
     dict); the jitted step is exercised by every rollout (`check_rollout_finite`)."""
     want = {"qpos": (7,), "qvel": (7,), "effort": (7,), "env_state": (task.env_state_dim,),
-            **getattr(task, "operator_obs", {})}  # what only the scripted operator watches
+            **task.operator_obs}  # what only the scripted operator watches
     assert {k: v.shape[1:] for k, v in states.obs.items()} == want
     assert all(v.dtype == jnp.float32 for v in states.obs.values())
     assert not np.asarray(states.done).any()
