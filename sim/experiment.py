@@ -60,7 +60,6 @@ step's) is not evaluated again, and an interrupted job continues from its runs' 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.metadata
 import json
 import math
@@ -193,7 +192,7 @@ def dataset_path(args: Args, task: str, demos: int | None = None, config=None) -
     digest of theirs (each swept value is recorded anew)."""
     name = f"{task}-{args.demos if demos is None else demos}eps-seed{args.record_seed}"
     if config is not None and config != TASKS[task].default_config():
-        name += "-" + hashlib.sha1(sim_record.task_config_json(config).encode()).hexdigest()[:10]
+        name += "-" + sim_record.physics_digest(config, TASKS[task].default_config())
     return Path(args.data_root) / name
 
 
@@ -230,7 +229,7 @@ def dataset_ready(path: Path, episodes: int, config=None) -> bool:
         raise ExperimentError(f"{path} is in the way of this study's dataset but is not a readable "
                               f"dataset ({err}); move it away or pass another --data-root") from None
     recorded = sim_record.recorded_task_config(store.meta)
-    if config is not None and recorded is not None and recorded != sim_record.task_config_json(config):
+    if config is not None and recorded is not None and not sim_record.config_matches(recorded, config):
         raise ExperimentError(
             f"dataset {path} was recorded with another task config than this study's (the "
             "physics changed since, or --task-set differs); delete it to record it again, or "

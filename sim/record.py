@@ -24,6 +24,7 @@ from __future__ import annotations  # noqa: I001  (sim must be imported before j
 
 import dataclasses
 import functools
+import hashlib
 import json
 from pathlib import Path
 
@@ -171,6 +172,42 @@ def task_config_json(config) -> str:
 def recorded_task_config(meta: DatasetMeta) -> str | None:
     """The task config JSON of a dataset this module recorded (None for any other dataset)."""
     return meta.source[len(_SOURCE):] if meta.source.startswith(_SOURCE) else None
+
+
+def _config_diff(now: dict, then: dict, defaults: dict) -> dict:
+    """The fields of `now` that `then` does not hold at the same value, nested dicts recursively.
+    A field missing from `then` counts as held at `defaults`' value: it was added to the config
+    after `then` was written, with the default that keeps the physics it had."""
+    diff = {}
+    for key, value in now.items():
+        old = then[key] if key in then else defaults.get(key)
+        if isinstance(value, dict) and isinstance(old, dict):
+            sub = _config_diff(value, old, defaults.get(key) if isinstance(defaults.get(key), dict)
+                               else {})
+            if sub:
+                diff[key] = sub
+        elif json.loads(json.dumps(value, default=str)) != old:
+            diff[key] = value
+    return diff
+
+
+def _as_json_dict(config) -> dict:
+    return json.loads(task_config_json(config))
+
+
+def config_matches(recorded: str, config) -> bool:
+    """Whether a dataset's recorded task config JSON is the physics of `config` (fields added to
+    the config class since the recording count as their defaults)."""
+    defaults = _as_json_dict(type(config)())
+    return not _config_diff(_as_json_dict(config), json.loads(recorded), defaults)
+
+
+def physics_digest(config, default) -> str:
+    """A short digest of how `config` differs from the task's `default` config: the suffix of a
+    swept point's dataset name. Only the changed fields enter it, so adding a config field (at a
+    default that keeps the physics) renames no dataset."""
+    diff = _config_diff(_as_json_dict(config), _as_json_dict(default), {})
+    return hashlib.sha1(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def success_summary(task, metrics, modes) -> dict:

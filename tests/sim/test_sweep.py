@@ -78,6 +78,27 @@ def test_each_swept_value_is_its_own_point_and_the_base_value_is_the_base_study(
     assert dataset_path(args, "foam_stop", 20, base.configs["foam_stop"]).name == "foam_stop-20eps-seed0"
 
 
+def test_a_field_added_to_the_task_config_after_a_recording_keeps_its_dataset():
+    """Datasets recorded before a config field existed (at a default that keeps the physics) are
+    still this physics, under the same name: no re-recording after an upgrade."""
+    import dataclasses
+    import json
+
+    from sim import record as sim_record
+
+    base = TASKS["board_wipe"].default_config()
+    soft = dataclasses.replace(base, stiffness=2500.0)
+    old = json.loads(sim_record.task_config_json(soft))
+    del old["observe_pose"]  # as a recording made before the field was added reads
+    assert sim_record.config_matches(json.dumps(old), soft)
+    assert not sim_record.config_matches(json.dumps(old), dataclasses.replace(soft, observe_pose=False))
+    assert not sim_record.config_matches(json.dumps(old), base)  # another stiffness is other physics
+    # the digest is of the change from the default only, and tells changes apart
+    digest = sim_record.physics_digest(soft, base)
+    assert digest == sim_record.physics_digest(task_config("board_wipe", [("stiffness", "2500")]), base)
+    assert digest != sim_record.physics_digest(dataclasses.replace(base, stiffness=40000.0), base)
+
+
 def test_a_sweep_value_a_sweep_task_cannot_take_is_refused_before_any_work(tmp_path):
     args = Args(tasks=("foam_stop",), task_set=("servo=sysid_p",),
                 sweep=("servo.position_p_gain=400,800",))
