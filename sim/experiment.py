@@ -334,16 +334,17 @@ def evaluation_calls(todo: dict, pending: list, table_checkpoint: str, steps: in
     checkpoint, the --eval-steps still missing), each (checkpoint step to load, None: the
     best-validation one; fills the table; the eval step it is, or None). Every call evaluates all
     pending runs, so every call has the shape of the first and runs its compiled program; the
-    table's "last" checkpoint shares the call of the eval step that is the final step."""
+    table's "last" checkpoint shares the call of the eval step that is the final step. The table's
+    call comes first: a chunk cut off by its time limit (a device call's end) still brings back
+    the table's numbers, and the step curve's missing points cost only their evaluations."""
     table = any(None in todo[r] for r in pending)
     wanted = sorted({s for r in pending for s in todo[r] if s is not None})
-    calls: list[tuple[int | None, bool, int | None]] = []
-    if table and table_checkpoint == "best":
-        calls.append((None, True, None))
-    calls += [(s, table and table_checkpoint == "last" and s == steps, s) for s in wanted]
-    if table and table_checkpoint == "last" and steps not in wanted:
-        calls.append((steps, True, None))
-    return calls
+    if not table:
+        return [(s, False, s) for s in wanted]
+    if table_checkpoint == "best":
+        return [(None, True, None)] + [(s, False, s) for s in wanted]
+    return [(steps, True, steps if steps in wanted else None)] + [(s, False, s) for s in wanted
+                                                                  if s != steps]
 
 
 class ChunkClock:

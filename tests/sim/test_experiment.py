@@ -104,9 +104,12 @@ def test_plans_every_seed_and_same_shape_variant_of_a_task_as_one_job(tmp_path):
         ((("act_tau", 1),), 500),
         ((("act_tau", 0), ("act_tau", 2), ("act_o_tau", 0), ("act_o_tau", 1), ("act_o_tau", 2)), 0)]
     # evaluation calls of the pending runs (None: the table's checkpoint; eval steps): every call
-    # evaluates all of them (one program shape); the table's last checkpoint rides step 3000's
+    # evaluates all of them (one program shape); the table's last checkpoint rides step 3000's,
+    # and goes first, so that a chunk cut off mid-evaluation still brings the table back
     todo = {("act", 0): [None, 1000, 3000], ("act", 1): [3000]}
-    assert evaluation_calls(todo, list(todo), "last", 3000) == [(1000, False, 1000), (3000, True, 3000)]
+    assert evaluation_calls(todo, list(todo), "last", 3000) == [(3000, True, 3000), (1000, False, 1000)]
+    assert evaluation_calls({("act", 0): [1000, 3000]}, [("act", 0)], "last", 3000) == [
+        (1000, False, 1000), (3000, False, 3000)]  # the table done: the curve's points in order
     assert evaluation_calls(todo, list(todo), "best", 3000) == [
         (None, True, None), (1000, False, 1000), (3000, False, 3000)]
     assert evaluation_calls({("act", 0): [None]}, [("act", 0)], "last", 3000) == [(3000, True, None)]
