@@ -84,6 +84,19 @@ def demo_lag(demo: dict, f0: float) -> np.ndarray:
     return np.concatenate([lag[:6], [0.0]]).astype(np.float32)
 
 
+def run_labels(runs: Sequence[tuple[str, int | None]]) -> list[str]:
+    """A source name per (variant, training seed): the variant, or "<variant> seed <s>" where
+    several runs of one variant are traced together (else the later would overwrite the earlier)."""
+    counts: dict[str, int] = {}
+    for variant, _ in runs:
+        counts[variant] = counts.get(variant, 0) + 1
+    labels = [v if counts[v] == 1 else f"{v} seed {s}" for v, s in runs]
+    if len(set(labels)) != len(labels):
+        raise TraceError(f"two runs of the same variant and seed traced together ({labels}); "
+                         "trace each once")
+    return labels
+
+
 def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, seed: int = 0,
             lead_offset: bool = False, progress=print) -> dict[str, dict[str, np.ndarray]]:
     """source -> {"traces": {name: (N, T, ...)}, "metrics": {name: (N,)}, "modes": (N,)} for the
@@ -116,18 +129,19 @@ def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, se
         results = evaluate_runs(run_dirs, task=task, episodes=episodes, seed=seed, record=names,
                                 max_worlds=MAX_WORLDS)
         names_of = list(task.mode_names)
-        for r in results:
+        labels = run_labels([(r.outcomes.variant, r.outcomes.train_seed) for r in results])
+        for r, label in zip(results, labels, strict=True):
             roll = r.outcomes
-            out[roll.variant] = {"traces": r.traces, "metrics": dict(roll.success),
-                                 "modes": np.array([names_of.index(m) for m in roll.modes])}
+            out[label] = {"traces": r.traces, "metrics": dict(roll.success),
+                          "modes": np.array([names_of.index(m) for m in roll.modes])}
         if lead_offset:
             offset = demo_lag(demo, getattr(task.config, "ink_force_floor", 1.0))
             programs = ProgramCache()
-            for run in run_dirs:
+            for run, label in zip(run_dirs, labels, strict=True):
                 policy = load_policy(check_run(run)[0])
                 if policy.config.variant.target != "follower":
                     continue
-                variant = f"{policy.config.variant.value}+lag"
+                variant = f"{label}+lag"
                 progress(f"{task_name}: {variant} (offset {np.round(offset, 3).tolist()} rad) ...")
                 ctrl, params = policy_controller(policy)
                 r = evaluate_controller(task, LeadOffset(ctrl), {"policy": params, "offset": offset},

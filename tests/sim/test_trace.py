@@ -18,3 +18,12 @@ def test_traces_run_in_the_physics_of_a_swept_point():
 def test_a_setting_the_task_cannot_take_is_refused_before_any_simulation():
     with pytest.raises(SettingError, match="latency_ticks"):
         trace.main(["--task", "board_wipe", "--task-set", "servo.latency_ticks=2"])
+
+
+def test_two_seeds_of_one_variant_are_traced_under_their_own_names():
+    """Tracing seeds of one variant side by side (why one seed fails) keeps both: the sources are
+    named by seed where a variant repeats, by the variant alone elsewhere."""
+    assert trace.run_labels([("act_tau", 0), ("act_tau", 2), ("act", 0)]) == [
+        "act_tau seed 0", "act_tau seed 2", "act"]
+    with pytest.raises(trace.TraceError, match="same variant and seed"):
+        trace.run_labels([("act_tau", 0), ("act_tau", 0)])
