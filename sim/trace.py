@@ -225,6 +225,14 @@ def _first(mask) -> float | None:
 
 COLORS = {"demo": "k", "replay_follower": "C0", "replay_next": "C9", "act": "C1", "act_tau": "C3",
           "act_o": "C2", "act_o_tau": "C4", "act_o+lag": "C6", "act_o_tau+lag": "C8"}
+# sources COLORS does not name ("act_tau seed 2", several seeds of one variant): colours no named
+# source uses, in order, so that no two lines of a figure share one
+SPARE_COLORS = ("C5", "C7", "tab:olive", "navy", "maroon", "darkgoldenrod")
+
+
+def source_colors(sources) -> dict[str, str]:
+    spare = iter(SPARE_COLORS * (1 + len(sources) // len(SPARE_COLORS)))
+    return {src: COLORS[src] if src in COLORS else next(spare) for src in sources}
 
 
 def plot(task: ContactTask, data: dict, episode: int, path: Path) -> Path:
@@ -236,8 +244,9 @@ def plot(task: ContactTask, data: dict, episode: int, path: Path) -> Path:
     fig, axes = plt.subplots(3, 3, figsize=(16, 11))
     t = np.arange(task.episode_steps) * DT
     f0 = getattr(task.config, "ink_force_floor", None)
+    colors = source_colors(list(data))
     for src, d in data.items():
-        tr, c = d["traces"], COLORS.get(src, None)
+        tr, c = d["traces"], colors[src]
         wide = {"lw": 3, "alpha": 0.4} if src == "demo" else {"lw": 1.2}
         if task_name == "board_wipe":
             sf = stroke_frame(task, tr)
@@ -300,8 +309,9 @@ def plot_all(task: ContactTask, data: dict, path: Path) -> Path:
     panels = (["s"] if task_name == "board_wipe" else []) + ["force", "lag"]
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.5))
     t = np.arange(task.episode_steps) * DT
+    colors = source_colors(list(data))
     for src, d in data.items():
-        tr, c = d["traces"], COLORS.get(src, None)
+        tr, c = d["traces"], colors[src]
         series = {"force": tr["force"], "lag": tr["action"][..., 1] - tr["qpos"][..., 1]}
         if task_name == "board_wipe":
             series["s"] = stroke_frame(task, tr)["s"] * 1e3

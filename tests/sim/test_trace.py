@@ -27,3 +27,6 @@ def test_two_seeds_of_one_variant_are_traced_under_their_own_names():
         "act_tau seed 0", "act_tau seed 2", "act"]
     with pytest.raises(trace.TraceError, match="same variant and seed"):
         trace.run_labels([("act_tau", 0), ("act_tau", 0)])
+    # and each gets a colour of its own, none a named source's
+    colors = trace.source_colors(["demo", "replay_follower", "act_tau seed 0", "act_tau seed 2"])
+    assert len(set(colors.values())) == 4 and colors["demo"] == trace.COLORS["demo"]
