@@ -226,8 +226,8 @@ def _first(mask) -> float | None:
 COLORS = {"demo": "k", "replay_follower": "C0", "replay_next": "C9", "act": "C1", "act_tau": "C3",
           "act_o": "C2", "act_o_tau": "C4", "act_o+lag": "C6", "act_o_tau+lag": "C8"}
 # sources COLORS does not name ("act_tau seed 2", several seeds of one variant): colours no named
-# source uses, in order, so that no two lines of a figure share one
-SPARE_COLORS = ("C5", "C7", "tab:olive", "navy", "maroon", "darkgoldenrod")
+# source uses (nor C7, the grey of the translucent demo line), in order, so that no two lines share one
+SPARE_COLORS = ("C5", "tab:olive", "navy", "magenta", "maroon", "darkgoldenrod")
 
 
 def source_colors(sources) -> dict[str, str]:
