@@ -15,13 +15,16 @@ see data/examples/README.md); the others default to `data/sim/<task>`
 
 The camera configs `<task>_<variant>_cam` (e.g. `bottle_press_act_tau_cam`) are the same with one
 camera, `SIM_CAM`: the ResNet18 trunk at a small image size (a 64x96 frame gives 2x3 image
-tokens), random init with frozen BatchNorm, so ImageNet weights load with
-`--model.backbone-weights PATH` (converted by actjax.convert). They keep env_state (the pose a
+tokens), random init with GroupNorm, since they train from scratch (docs/results/cam-2026-12-24:
+frozen BatchNorm at identity statistics leaves the random trunk unnormalised, its gradient spiked
+in 2 of 3 batch-32 runs and it learned no better than a blind policy). ImageNet weights need their
+BatchNorm statistics: `--model.backbone-weights PATH --model.backbone-norm frozen_bn` (converted
+by actjax.convert, which says so if the norm is missing). They keep env_state (the pose a
 camera would give; in Foam Stop the block is invisible by design, sim/assets/scene_foam_stop.xml).
 Their datasets: `python -m sim.record --task <task> --cameras cam_high --image-size 64x96
 --out data/sim/<task>_cam`. `bottle_press_hidden_pose` (sim.tasks.bottle_press) is bottle_press
 with env_state reading zeros: its `_cam` configs must find the bottle in the image, its state-only
-ones cannot find it at all (the control); docs/results/cam-2026-12-23 compares them.
+ones cannot find it at all (the control); docs/results/cam-2026-12-23 and cam-2026-12-24 compare them.
 """
 
 from __future__ import annotations
@@ -70,7 +73,7 @@ SIM_TRAIN = dict(
 SIM_RUNTIME = dict(temporal_ensemble=True, ensemble_k=0.01)
 
 # The `<task>_<variant>_cam` configs: SIM_MODEL plus these (camera names as in sim/assets/stage.xml).
-SIM_CAM = dict(camera_names=("cam_high",), image_size=(64, 96))
+SIM_CAM = dict(camera_names=("cam_high",), image_size=(64, 96), backbone_norm="group_norm")
 
 
 def data_path(task: str) -> str:

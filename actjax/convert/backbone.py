@@ -77,7 +77,8 @@ def load_backbone_weights(params: Mapping, path: str | Path) -> dict:
     if any(p[-1] == "scale" for p in trunk):
         raise ConversionError(
             "the trunk uses GroupNorm (model.backbone_norm='group_norm'); pretrained torchvision "
-            "weights need their BatchNorm statistics: set model.backbone_norm='frozen_bn'"
+            "weights need their BatchNorm statistics: set model.backbone_norm='frozen_bn' "
+            "(--model.backbone-norm frozen_bn)"
         )
     converted = torchvision_to_trunk(sd)
     check_fits(converted, trunk, f"backbone weights {path}")

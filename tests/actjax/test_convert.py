@@ -114,7 +114,8 @@ def test_backbone_weights_reject_wrong_shape_and_group_norm(trunk_fixture, tmp_p
         convert.load_backbone_weights({"backbone": nnx.to_pure_dict(state)}, path)
 
     _, gn_state = nnx.split(ResNet18(norm="group_norm", rngs=nnx.Rngs(0)))
-    with pytest.raises(convert.ConversionError, match="GroupNorm"):
+    # the sim _cam configs default to GroupNorm: the message names the flag that loads the weights
+    with pytest.raises(convert.ConversionError, match=r"GroupNorm.*--model\.backbone-norm frozen_bn"):
         convert.load_backbone_weights({"backbone": nnx.to_pure_dict(gn_state)}, path)
 
 

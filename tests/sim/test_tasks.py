@@ -40,6 +40,8 @@ def test_registered_task(name):
         cam = get_config(f"{name}_{variant.value}_cam")  # its one-camera twin
         check_compatible(cam, cls)  # the scene has the camera
         assert infer_task(cam, None) == name and cam.model.camera_names == ("cam_high",)
+        # it trains its trunk from scratch: GroupNorm, not frozen BatchNorm at identity statistics
+        assert cam.model.backbone_norm == "group_norm"
         # the task produces every input the config reads, at its width
         for key, dim in config.model.obs_dims().items():
             assert obs[key].shape == (dim,), (key, obs[key].shape)
