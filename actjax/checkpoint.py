@@ -17,6 +17,7 @@ import contextlib
 import json
 import logging
 import sys
+import traceback
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -89,13 +90,16 @@ def _quiet_read_only_notices():
 
 
 def _drop_closed_loop_callbacks() -> None:
-    """Silence the "Event loop is closed" errors that follow a failed orbax restore (idempotent).
+    """Silence the leftovers of a failed orbax restore (idempotent): one error, not thousands.
 
     Orbax runs a restore in an event loop and closes it as soon as one array fails to read;
     tensorstore still completes the reads in flight, and each completion tries to wake the closed
-    loop and is reported as an unraisable RuntimeError: thousands of tracebacks for two damaged
-    checkpoints, burying the one error that says what to do. Nothing awaits those reads, so
-    dropping exactly this error loses nothing; every other one reaches the previous hook.
+    loop and is reported as an unraisable RuntimeError ("Event loop is closed"). Other reads of
+    the same restore may fail too after the first failure has ended it; nothing retrieves their
+    exceptions, so asyncio logs each as "Task exception was never retrieved" when the task is
+    collected (whether that happens before exit is a race: under load it does). Nothing awaits
+    either kind, and the restore's own error already says what is wrong, so dropping exactly
+    these loses nothing; every other unraisable error and asyncio log record passes through.
     """
     previous = sys.unraisablehook
     if getattr(previous, "actjax_drops_closed_loop", False):
@@ -109,6 +113,20 @@ def _drop_closed_loop_callbacks() -> None:
 
     hook.actjax_drops_closed_loop = True
     sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_keep_unless_orbax_read_never_retrieved)
+
+
+def _keep_unless_orbax_read_never_retrieved(record: logging.LogRecord) -> bool:
+    """False for asyncio's report of an orbax deserialisation task whose failure nobody awaited."""
+    if not str(record.msg).startswith("Task exception was never retrieved") or not record.exc_info:
+        return True
+    tb = record.exc_info[2]
+    files = [frame.filename for frame in traceback.extract_tb(tb)] if tb is not None else []
+    return not any(_ORBAX_SERIALIZATION in Path(f).as_posix() for f in files)
+
+
+# Where orbax's array reads run (orbax/checkpoint/_src/serialization/serialization.py).
+_ORBAX_SERIALIZATION = "orbax/checkpoint/_src/serialization/"
 
 
 def _reason(err: Exception) -> str:

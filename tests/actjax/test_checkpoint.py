@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
+import gc
 import json
 import logging
 import os
@@ -147,6 +149,30 @@ def test_opt_state_round_trip_and_mismatch():
     with pytest.raises(checkpoint.CheckpointError, match="optimizer state has"):
         checkpoint.unflatten_opt_state(optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-3)).init(params),
                                        {"00000": flat["00000"]})
+
+
+def test_failed_reads_of_a_failed_restore_are_not_reported_again(caplog):
+    """After one array of a restore fails, orbax stops awaiting the others; those that fail too are
+    reported by asyncio when collected ("Task exception was never retrieved", a traceback each,
+    after the one error line: a race that the machine's load decides). Only those are dropped."""
+    checkpoint._drop_closed_loop_callbacks()
+    orbax_file = "/site-packages/orbax/checkpoint/_src/serialization/serialization.py"
+    namespace = {}
+    exec(compile("async def read():\n    raise ValueError('tensorstore: no such file')\n", orbax_file, "exec"),
+         namespace)
+
+    async def elsewhere():
+        raise ValueError("a bug outside orbax")
+
+    loop = asyncio.new_event_loop()
+    with caplog.at_level(logging.ERROR, logger="asyncio"):
+        tasks = [loop.create_task(namespace["read"]()), loop.create_task(elsewhere())]
+        loop.run_until_complete(asyncio.sleep(0.01))  # both fail; nobody retrieves either
+        loop.close()
+        del tasks
+        gc.collect()
+    reported = [r for r in caplog.records if str(r.msg).startswith("Task exception was never retrieved")]
+    assert len(reported) == 1 and "a bug outside orbax" in str(reported[0].exc_info[1])
 
 
 def test_two_unreadable_checkpoints_give_one_line(tmp_path, debug_config):
