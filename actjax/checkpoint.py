@@ -120,9 +120,8 @@ def _keep_unless_orbax_read_never_retrieved(record: logging.LogRecord) -> bool:
     """False for asyncio's report of an orbax deserialisation task whose failure nobody awaited."""
     if not str(record.msg).startswith("Task exception was never retrieved") or not record.exc_info:
         return True
-    tb = record.exc_info[2]
-    files = [frame.filename for frame in traceback.extract_tb(tb)] if tb is not None else []
-    return not any(_ORBAX_SERIALIZATION in Path(f).as_posix() for f in files)
+    frames = traceback.extract_tb(record.exc_info[2])
+    return not any(_ORBAX_SERIALIZATION in Path(frame.filename).as_posix() for frame in frames)
 
 
 # Where orbax's array reads run (orbax/checkpoint/_src/serialization/serialization.py).

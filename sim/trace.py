@@ -23,7 +23,9 @@ with commit and versions.
 
 from __future__ import annotations  # noqa: I001  (sim must be imported before jax runs)
 
+import collections
 import dataclasses
+import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,9 +89,7 @@ def demo_lag(demo: dict, f0: float) -> np.ndarray:
 def run_labels(runs: Sequence[tuple[str, int | None]]) -> list[str]:
     """A source name per (variant, training seed): the variant, or "<variant> seed <s>" where
     several runs of one variant are traced together (else the later would overwrite the earlier)."""
-    counts: dict[str, int] = {}
-    for variant, _ in runs:
-        counts[variant] = counts.get(variant, 0) + 1
+    counts = collections.Counter(variant for variant, _ in runs)
     labels = [v if counts[v] == 1 else f"{v} seed {s}" for v, s in runs]
     if len(set(labels)) != len(labels):
         raise TraceError(f"two runs of the same variant and seed traced together ({labels}); "
@@ -231,7 +231,7 @@ SPARE_COLORS = ("C5", "tab:olive", "navy", "magenta", "maroon", "darkgoldenrod")
 
 
 def source_colors(sources) -> dict[str, str]:
-    spare = iter(SPARE_COLORS * (1 + len(sources) // len(SPARE_COLORS)))
+    spare = itertools.cycle(SPARE_COLORS)
     return {src: COLORS[src] if src in COLORS else next(spare) for src in sources}
 
 

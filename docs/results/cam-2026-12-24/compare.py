@@ -2,24 +2,22 @@
 
     python docs/results/cam-2026-12-24/compare.py
 
-Each subfolder holds one policy's sim.eval output on the same 100 worlds (`--seed 0`): its
-success.json (Wilson 95 % intervals) and rollouts-*.npz (per-episode success and hidden mode, in
-the same episode order for every policy, which is what makes the paired test valid). Paired test:
+Each subfolder holds one policy's sim.eval output on the same 100 worlds (`--seed 0`); its
+rollouts-*.npz (sim.report.EvalOutcomes: per-episode success and hidden mode, in the same episode
+order for every policy, which is what makes the paired test valid) gives both the rates (Wilson
+95 % intervals, sim.report.summarize) and the paired test:
 exact McNemar, a two-sided binomial test on the discordant episodes (scipy.stats.binomtest; scipy
 comes with jax). Writes success.png and prints the Markdown tables README.md quotes.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from scipy.stats import binomtest
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy.stats import binomtest  # noqa: E402
+from sim.report import EvalOutcomes, Row, pyplot, summarize
 
 HERE = Path(__file__).resolve().parent
 MODES = ("all", "soft", "stiff")
@@ -47,22 +45,20 @@ PAIRS = (
 )
 
 
-def rows(folder: str) -> dict[str, dict]:
-    table = json.loads((HERE / folder / "success.json").read_text())["rows"]
-    return {r["mode"]: r for r in table if r["metric"] == "success"}
-
-
-def episodes(folder: str) -> tuple[np.ndarray, np.ndarray]:
+def outcomes(folder: str) -> EvalOutcomes:
     (path,) = (HERE / folder).glob("rollouts-*.npz")
-    z = np.load(path)
-    return z["success__success"].astype(bool), z["modes"]
+    return EvalOutcomes.load(path)
 
 
-def paired(a: str, b: str) -> list[str]:
-    sa, ma = episodes(a)
-    sb, mb = episodes(b)
-    if not (ma == mb).all():
-        raise ValueError(f"{a} and {b} were not evaluated on the same worlds")
+def rows(result: EvalOutcomes) -> dict[str, Row]:
+    """mode -> the success metric's row."""
+    return {r.mode: r for r in summarize([result]) if r.metric == "success"}
+
+
+def paired(a: EvalOutcomes, b: EvalOutcomes) -> list[str]:
+    sa, sb, ma = a.success["success"], b.success["success"], a.modes
+    if not (ma == b.modes).all():
+        raise ValueError(f"{a.extra['checkpoint']} and {b.extra['checkpoint']} were not evaluated on the same worlds")
     out = []
     for mode in MODES:
         m = np.ones_like(sa) if mode == "all" else ma == mode
@@ -73,26 +69,27 @@ def paired(a: str, b: str) -> list[str]:
 
 
 def main() -> None:
-    present = [(f, label) for f, label in POLICIES if (HERE / f / "success.json").exists()]
+    present = [(f, label) for f, label in POLICIES if any((HERE / f).glob("rollouts-*.npz"))]
+    results = {f: outcomes(f) for f, _ in present}
+    table = {f: rows(results[f]) for f, _ in present}
     print("| policy | " + " | ".join(MODES) + " |\n|---|" + "---|" * len(MODES))
     for f, label in present:
-        r = rows(f)
-        cells = [f"{100 * r[m]['rate']:.0f} % [{100 * r[m]['lo']:.1f}, {100 * r[m]['hi']:.1f}] ({r[m]['n']})"
-                 for m in MODES]
+        r = table[f]
+        cells = [f"{100 * r[m].rate:.0f} % [{100 * r[m].lo:.1f}, {100 * r[m].hi:.1f}] ({r[m].n})" for m in MODES]
         print(f"| {label} (`{f}/`) | " + " | ".join(cells) + " |")
     print("\n| A vs B | " + " | ".join(f"{m}: A won / lost" for m in MODES) + " |\n|---|" + "---|" * len(MODES))
-    have = {f for f, _ in present}
     for a, b in PAIRS:
-        if a in have and b in have:
-            print(f"| {a} vs {b} | " + " | ".join(paired(a, b)) + " |")
+        if a in results and b in results:
+            print(f"| {a} vs {b} | " + " | ".join(paired(results[a], results[b])) + " |")
 
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(12, 4.2))
     width = 0.8 / len(present)
     for i, (f, label) in enumerate(present):
-        r = rows(f)
+        r = table[f]
         x = np.arange(len(MODES)) + (i - (len(present) - 1) / 2) * width
-        rate = np.array([r[m]["rate"] for m in MODES])
-        err = np.array([[r[m]["rate"] - r[m]["lo"] for m in MODES], [r[m]["hi"] - r[m]["rate"] for m in MODES]])
+        rate = np.array([r[m].rate for m in MODES])
+        err = np.array([[r[m].rate - r[m].lo for m in MODES], [r[m].hi - r[m].rate for m in MODES]])
         ax.bar(x, 100 * rate, width, yerr=100 * err, capsize=2, label=label,
                hatch="//" if "camera" in label else None, color=f"C{i}")
     ax.set_xticks(np.arange(len(MODES)), [f"{m} bottles" for m in MODES])
