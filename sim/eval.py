@@ -44,7 +44,7 @@ from actjax.cli import entry_point
 from sim import tasks as sim_tasks
 from sim.controllers import Controller, RunGroups, policy_controller
 from sim.render import HostRenderer, parse_cameras, parse_image_size
-from sim.report import EvalOutcomes, write_report
+from sim.report import EvalOutcomes, FailureCauses, write_report
 from sim.rollout import Rollout, pick_traces
 from sim.runs import EvalError, check_run, evaluated_step, load_checked, load_policy
 from sim.seeds import check_eval_seed, eval_keys
@@ -67,15 +67,19 @@ class EvalResult:
         return self.control_steps / self.seconds_run
 
 
-def outcomes(task, states) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(hidden-mode name per episode, success metrics per episode) from the final batched states.
+def outcomes(task, states) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(hidden-mode name per episode, success metrics, final metrics) from the final batched
+    states, each metric (N,).
 
     Every boolean metric whose name starts with "success" is a success metric (plug insertion
-    adds its 1-attempt / <=2-attempt ones); an episode that went NaN fails them all (base task)."""
+    adds its 1-attempt / <=2-attempt ones); an episode that went NaN fails them all (base task).
+    Every other metric with one value per episode is a final metric (EvalOutcomes.final: Foam
+    Stop's force, max_compression, tcp_speed, ..., and the base task's "nan")."""
     modes = np.asarray(task.mode_names)[np.asarray(task.mode_of(states.info))]
-    success = {k: np.asarray(v) for k, v in states.metrics.items()
-               if k.startswith("success") and np.asarray(v).dtype == bool}
-    return modes, success
+    metrics = {k: np.asarray(v) for k, v in states.metrics.items()}
+    success = {k: v for k, v in metrics.items() if k.startswith("success") and v.dtype == bool}
+    final = {k: v for k, v in metrics.items() if k not in success and v.shape == modes.shape}
+    return modes, success, final
 
 
 class _ProgressRelay:
@@ -167,13 +171,13 @@ def evaluate_controller(task, controller: Controller, params, *, episodes: int, 
             bar.stop()
         program.progress.bar = None
     t2 = time.perf_counter()
-    modes, success = outcomes(task, states)
+    modes, success, final = outcomes(task, states)
     traces = {k: np.asarray(v) for k, v in traces.items()}
     if force_x:
         traces["force_x"] = ee_force_x(traces["qpos"], traces["effort"])
     result = EvalOutcomes(task.name, variant, modes, success, force_x=traces.get("force_x"),
                           train_seed=train_seed, eval_seed=seed,
-                          extra={"episode_steps": n_steps, **(extra or {})})
+                          extra={"episode_steps": n_steps, **(extra or {})}, final=final)
     fields = {k: np.asarray(v) for k, v in (states.info.get("model_fields") or {}).items()}
     return EvalResult(result, t1 - t0, t2 - t1, episodes * n_steps, traces, fields)
 
@@ -319,9 +323,10 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
         for c in range(calls):
             program.progress.offset = c * n_steps
             states, traces = jax.block_until_ready(program.compiled(stacked, call_keys(c)))
-            modes, success = outcomes(task, states)
+            modes, success, final = outcomes(task, states)
             fields = {k: np.asarray(v) for k, v in (states.info.get("model_fields") or {}).items()}
-            got.append((modes, success, {k: np.asarray(v) for k, v in traces.items()}, fields))
+            got.append((modes, success, {k: np.asarray(v) for k, v in traces.items()}, fields,
+                        final))
     finally:
         if bar:
             bar.stop()
@@ -337,6 +342,7 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
     success = {k: per_run([g[1][k] for g in got]) for k in got[0][1]}
     traces = {k: per_run([g[2][k] for g in got]) for k in got[0][2]}
     fields = {k: per_run([g[3][k] for g in got]) for k in got[0][3]}
+    final = {k: per_run([g[4][k] for g in got]) for k in got[0][4]}
     results: list[EvalResult | None] = [None] * n_runs
     for b, i in enumerate(layout):
         policy, (run_dir, _) = policies[i], checked[i]
@@ -351,7 +357,8 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
                             extra={"episode_steps": n_steps, "checkpoint": str(run_dir),
                                    "config": config.name, "dataset": config.data.path or "",
                                    "step": evaluated_step(run_dir, step),
-                                   "trained_steps": latest_step(run_dir)})
+                                   "trained_steps": latest_step(run_dir)},
+                            final={k: v[b] for k, v in final.items()})
         results[i] = EvalResult(roll, t1 - t0, t2 - t1, episodes * n_steps, run_traces,
                                 {k: v[b] for k, v in fields.items()})
     return results
@@ -475,10 +482,10 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     dataset = roll.extra.get("dataset")
     if sim_tasks.TASKS[roll.task].reports_force_equilibrium and dataset and Path(dataset).exists():
         demo_fx = demo_force_x(dataset)  # the checkpoint's own training demonstrations
-    out = _save_results(roll, out, demo_fx, args.seed)
+    task_obj = sim_tasks.make(roll.task)  # the config the checkpoint was evaluated with
+    out = _save_results(roll, out, demo_fx, args.seed, task_obj.failure_causes)
     if args.video:
-        for path in write_rollout_videos(sim_tasks.make(roll.task), res, out, args.video,
-                                         *video_settings):
+        for path in write_rollout_videos(task_obj, res, out, args.video, *video_settings):
             console.print(f"video: {path}")
     console.print(f"{res.control_steps} control steps: compile {res.seconds_compile:.1f} s, run "
                   f"{res.seconds_run:.1f} s ({res.control_steps / res.seconds_run:.0f} steps/s). "
@@ -486,11 +493,13 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     return res
 
 
-def _save_results(roll: EvalOutcomes, out: Path, demo_fx, eval_seed: int) -> Path:
+def _save_results(roll: EvalOutcomes, out: Path, demo_fx, eval_seed: int,
+                  failure_causes: FailureCauses) -> Path:
     """Outcomes and report into `out`; if that fails after all, into a temporary folder."""
     def write(folder: Path) -> None:
         roll.save(folder / f"rollouts-{roll.task}-{roll.variant}.npz")
         write_report([roll], folder, demo_fx=demo_fx, print_tables=True,
+                     failure_causes={roll.task: failure_causes},
                      checkpoint=roll.extra["checkpoint"], eval_seed=eval_seed)
 
     try:

@@ -21,14 +21,14 @@ convergence on success against step (success_vs_step.png) beside the validation 
 multiples of train.val_every, 500 in the sim configs). The folder:
 
     results.md            the table, every cell "rate [lo, hi] (n)"; per-seed spread; the paper's
-                          real-robot table beside it; Foam Stop equilibrium; sweeps; commit and
-                          versions
+                          real-robot table beside it; Foam Stop equilibrium and failure
+                          causes; sweeps; commit and versions
     success.{json,csv,png} per task / variant / hidden mode, Wilson 95 % intervals
     foam_force.png        Foam Stop Fₓ over the episode per variant and height mode vs demos
     sweep_<field>.png     success per variant against each swept value (--sweep)
     rollouts/*.npz        per-episode outcomes, one file per run as its task is evaluated
                           (rebuild the report: python -m sim.report)
-    rollouts/steps/*.npz  the same at each --eval-steps checkpoint (success only, no Fₓ traces)
+    rollouts/steps/*.npz  the same at each --eval-steps checkpoint (no Fₓ traces)
     success_vs_step.{png,json}  with --eval-steps: per task success (Wilson 95 %, seeds pooled)
                           per variant against training step, and each run's validation loss there
     runs/                 the training runs
@@ -130,6 +130,13 @@ RECORD_WORLDS = 64
 # for the process: chunks run from Python one after another (tests) compile each program once.
 _PROGRAMS = sim_eval.ProgramCache()
 _TASK_OBJECTS: dict = {}
+
+
+def task_object(task: str, config):
+    """The process's one task object of `task` with `config` (built on first use)."""
+    if (task, config) not in _TASK_OBJECTS:
+        _TASK_OBJECTS[(task, config)] = TASKS[task](config)
+    return _TASK_OBJECTS[(task, config)]
 
 
 class ExperimentError(UserError, ValueError):
@@ -604,10 +611,7 @@ def main(argv: list[str] | None = None) -> Path:
         save_meta()
 
     def task_of(point: Point, task: str):
-        config = point.configs[task]
-        if (task, config) not in _TASK_OBJECTS:
-            _TASK_OBJECTS[(task, config)] = TASKS[task](config)
-        return _TASK_OBJECTS[(task, config)]
+        return task_object(task, point.configs[task])
 
     def data_of(point: Point, task: str) -> Path:
         return dataset_path(args, task, point.demos, point.configs[task])
@@ -863,7 +867,10 @@ def _write(point: Point, rollouts, missing: int, args: Args, meta: dict, data_of
                         paper=not point.label, sections=sections,
                         table_checkpoint=args.table_checkpoint, step_outcomes=step_rollouts,
                         val_losses=val, settings=dataclasses.asdict(args),
-                        provenance=meta["provenance"])
+                        provenance=meta["provenance"],
+                        # each task's breakdown with the task config the point's episodes ran with
+                        failure_causes={t: task_object(t, point.configs[t]).failure_causes
+                                        for t in point.tasks})
 
 
 if __name__ == "__main__":

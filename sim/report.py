@@ -1,8 +1,9 @@
 """Success statistics and figures for batched evaluations.
 
 An `EvalOutcomes` record holds what one evaluation (one checkpoint on one task) produced, per
-episode: the hidden mode, one boolean per success metric and, for a task that reports the force
-equilibrium (Foam Stop), the end-effector force trace. `save` / `load` keep it as an .npz.
+episode: the hidden mode, one boolean per success metric, the task's other scalar metrics at the
+episode's end (`final`) and, for a task that reports the force equilibrium (Foam Stop), the
+end-effector force trace. `save` / `load` keep it as an .npz.
 This module turns a list of them into
 
 * rows of success rate with a Wilson 95 % interval and n, per task, variant and hidden mode
@@ -15,6 +16,9 @@ This module turns a list of them into
 * the Foam Stop figure: Fₓ of the end-effector wrench proxy over the episode, averaged per variant
   and height mode, against the demonstrations' mean, plus the final-second equilibrium error
   (`foam_force_figure`, `equilibrium_errors`), for the outcomes that carry an Fₓ trace.
+* the failed episodes by cause per task, variant and mode (`failure_rows`, `failure_markdown`),
+  for a task that defines its causes (ContactTask.failure_causes: Foam Stop) and the outcomes
+  that carry final metrics.
 
 It needs numpy, rich and matplotlib only (no jax, no mujoco), so reports can be rebuilt anywhere
 from the saved `rollouts-*.npz` files: `python -m sim.report ROLLOUTS.npz... --out DIR`.
@@ -25,7 +29,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated
@@ -61,6 +65,17 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
+FINAL_PREFIX = "final__"  # .npz key of a final task metric: final__<metric>
+
+
+def _final_array(values) -> np.ndarray:
+    """A final task metric as stored: booleans stay bool, any other number float32 (one float32
+    per episode and metric keeps a study's rollouts small; the metrics are forces, lengths,
+    speeds and counts, whose float32 rounding no report resolves)."""
+    values = np.asarray(values)
+    return values if values.dtype == bool else values.astype(np.float32)
+
+
 @dataclass
 class EvalOutcomes:
     """Per-episode outcome of one evaluation: one checkpoint (task, variant, training seed)."""
@@ -73,6 +88,9 @@ class EvalOutcomes:
     train_seed: int | None = None
     eval_seed: int | None = None
     extra: dict[str, str | int | float] = field(default_factory=dict)
+    # metric -> (N,): every other scalar task metric at the episode's end (float32; booleans as
+    # bool), e.g. Foam Stop's force and max_compression: what a failure-cause breakdown reads
+    final: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
         self.modes = np.asarray(self.modes).astype(str)
@@ -89,6 +107,11 @@ class EvalOutcomes:
             self.force_x = np.asarray(self.force_x, dtype=np.float32)
             if self.force_x.ndim != 2 or self.force_x.shape[0] != n:
                 raise ValueError(f"force_x has shape {self.force_x.shape}, expected ({n}, T)")
+        self.final = {k: _final_array(v) for k, v in self.final.items()}
+        for k, v in self.final.items():
+            if v.shape != (n,):
+                raise ValueError(f"final metric {k!r} has shape {v.shape}, expected ({n},) "
+                                 "(one value per episode)")
 
     @property
     def n(self) -> int:
@@ -99,7 +122,8 @@ class EvalOutcomes:
         keep = np.asarray(keep, bool)
         return replace(
             self, modes=self.modes[keep], success={k: v[keep] for k, v in self.success.items()},
-            force_x=None if self.force_x is None else self.force_x[keep])
+            force_x=None if self.force_x is None else self.force_x[keep],
+            final={k: v[keep] for k, v in self.final.items()})
 
     def save(self, path: str | Path) -> Path:
         """Write as .npz (arrays) with the scalar fields as a JSON string; no pickle."""
@@ -108,7 +132,8 @@ class EvalOutcomes:
         meta = {"task": self.task, "variant": self.variant, "train_seed": self.train_seed,
                 "eval_seed": self.eval_seed, "extra": self.extra,
                 "metrics": sorted(self.success)}
-        arrays = {"modes": self.modes, **{f"success__{k}": v for k, v in self.success.items()}}
+        arrays = {"modes": self.modes, **{f"success__{k}": v for k, v in self.success.items()},
+                  **{f"{FINAL_PREFIX}{k}": v for k, v in self.final.items()}}
         if self.force_x is not None:
             # float16 on disk (3 significant digits of a force in N, half the bytes): a study's
             # rollouts come back from a GPU machine in a few files of limited size
@@ -124,7 +149,10 @@ class EvalOutcomes:
                        success={k: z[f"success__{k}"] for k in meta["metrics"]},
                        force_x=z["force_x"] if "force_x" in z.files else None,
                        train_seed=meta["train_seed"], eval_seed=meta["eval_seed"],
-                       extra=meta["extra"])
+                       extra=meta["extra"],
+                       # files written before `final` existed have none of its keys: {}
+                       final={k.removeprefix(FINAL_PREFIX): z[k] for k in z.files
+                              if k.startswith(FINAL_PREFIX)})
 
 
 @dataclass(frozen=True)
@@ -652,12 +680,80 @@ def foam_force_figure(outcomes: Sequence[EvalOutcomes], demo_fx: Mapping[str, Se
     return _save(plt, fig, path)
 
 
+# ------------------------------------------------------------------------------ failure causes
+
+# A task's failure-cause breakdown (ContactTask.failure_causes, bound to the task config the
+# episodes ran with): (final metrics, success) -> {cause: (N,) bool}, or None for a task without one
+FailureCauses = Callable[[Mapping[str, np.ndarray], np.ndarray], "dict[str, np.ndarray] | None"]
+
+
+@dataclass(frozen=True)
+class FailureRow:
+    """The failed episodes of one (task, variant, hidden mode) by cause, training seeds pooled."""
+
+    task: str
+    variant: str
+    mode: str
+    n: int
+    failed: int
+    causes: dict[str, int]  # cause -> failed episodes, in the task's priority order
+    median_force: float | None  # median final "force" metric over all n episodes, N
+
+
+def failure_rows(outcomes: Sequence[EvalOutcomes],
+                 causes_of: Mapping[str, FailureCauses]) -> list[FailureRow]:
+    """Per (task, variant, mode): the failures under each cause of `causes_of[task]`, for the
+    outcomes that carry final metrics (rollouts written before EvalOutcomes.final have none and
+    are left out); tasks without a breakdown give no rows."""
+    pooled: dict[tuple[str, str], list[tuple[np.ndarray, dict, dict]]] = {}
+    for r in outcomes:
+        causes = causes_of[r.task](r.final, r.success["success"]) \
+            if r.final and r.task in causes_of else None
+        if causes is not None:
+            pooled.setdefault((r.task, r.variant), []).append((r.modes, causes, r.final))
+    rows = []
+    for (task, variant), parts in pooled.items():
+        modes = np.concatenate([m for m, _, _ in parts])
+        causes = {c: np.concatenate([cs[c] for _, cs, _ in parts]) for c in parts[0][1]}
+        force = (np.concatenate([f["force"] for _, _, f in parts])
+                 if all("force" in f for _, _, f in parts) else None)
+        for mode in _mode_order(modes):
+            sel = modes == mode
+            counts = {c: int(v[sel].sum()) for c, v in causes.items()}
+            rows.append(FailureRow(task, variant, mode, int(sel.sum()), sum(counts.values()),
+                                   counts, None if force is None else float(np.median(force[sel]))))
+    return rows
+
+
+def failure_markdown(rows: Sequence[FailureRow]) -> str:
+    """One table per task: a row per (variant, mode), a column per cause."""
+    lines = []
+    for task in dict.fromkeys(r.task for r in rows):
+        rs = [r for r in rows if r.task == task]
+        causes = list(rs[0].causes)
+        force = all(r.median_force is not None for r in rs)
+        lines += [f"**{task}**", "",
+                  "| variant | mode | n | failed | " + " | ".join(causes)
+                  + (" | median final force [N] |" if force else " |"),
+                  "|---|---|---|---|" + "---|" * (len(causes) + force)]
+        lines += [f"| {r.variant} | {r.mode} | {r.n} | {r.failed} | "
+                  + " | ".join(str(r.causes[c]) for c in causes)
+                  + (f" | {r.median_force:.2f} |" if force else " |") for r in rs]
+        lines.append("")
+    lines.append("Cells: failed episodes by cause, as the task defines them (its failure_causes, "
+                 "e.g. sim.tasks.foam_stop): mutually exclusive, each failure under the first "
+                 "cause that holds in column order; the median final force is over all n "
+                 "episodes; training seeds pooled.")
+    return "\n".join(lines)
+
+
 def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
                  demo_fx: Mapping[str, Sequence[np.ndarray]] | None = None,
                  print_tables: bool = True, preamble: str = "", paper: bool = False,
                  sections: Sequence[str] = (), table_checkpoint: str | None = None,
                  step_outcomes: Sequence[EvalOutcomes] = (),
                  val_losses: Mapping[tuple[str, str, int], Mapping[int, float]] | None = None,
+                 failure_causes: Mapping[str, FailureCauses] | None = None,
                  **json_extra) -> dict[str, Path]:
     """Everything for a list of evaluations into `out_dir`: success.{json,csv,png}, results.md and,
     when Foam Stop outcomes and demonstrations are given, foam_force.png + equilibrium rows.
@@ -668,7 +764,9 @@ def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
     checkpoints, sim.experiment --eval-steps): success against training step,
     success_vs_step.{png,json}, with each run's validation loss there from `val_losses`
     ((task, variant, seed) -> {step: loss}); `paper`: the paper's real-robot table beside the
-    simulated cells (sim.paper); `sections`: markdown appended at the end (e.g. sweeps)."""
+    simulated cells (sim.paper); `failure_causes` (task -> its ContactTask.failure_causes): a
+    table of the failures by cause per task, variant and mode, for the outcomes that carry final
+    metrics (none for older rollouts); `sections`: markdown appended at the end (e.g. sweeps)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(outcomes)
@@ -713,9 +811,13 @@ def write_report(outcomes: Sequence[EvalOutcomes], out_dir: str | Path, *,
         files["foam_png"] = foam_force_figure(foam, demo_fx, out / "foam_force.png")
         md += ["", "## Foam Stop: final-second Fₓ equilibrium", "", equilibrium_markdown(eq_rows),
                "", "![Foam Stop force](foam_force.png)"]
+    failures = failure_rows(outcomes, failure_causes or {})
+    if failures:
+        md += ["", "## Failure causes", "", failure_markdown(failures)]
     md += ["", "![Success rates](success.png)", ""]
     md += [m for section in sections for m in (section, "")]
     rows_to_json(rows, files["json"], equilibrium=[r.__dict__ for r in eq_rows],
+                 failure_causes=[r.__dict__ for r in failures],
                  per_seed=[{**sp.__dict__, "sd": sp.sd} for sp in spreads], **json_extra)
     rows_to_csv(rows, files["csv"])
     bar_chart(rows, files["png"])

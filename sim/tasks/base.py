@@ -25,6 +25,11 @@ A task subclasses `ContactTask`, is registered once in `sim.tasks` and fills in 
                                                 every boolean "success*" metric is a success rate
                                                 of the evaluation (plug insertion's per attempt)
   applied_force(data, info) -> (nv,)            optional custom force law (default none)
+  failure_causes(final, success) -> dict | None optional (default None: no breakdown): why each
+                                                failed episode failed, {cause: (N,) bool}, mutually
+                                                exclusive, from the final metrics sim.eval keeps
+                                                (EvalOutcomes.final); numpy only (the report runs
+                                                without jax)
 
 Observations (docs/ARCHITECTURE.md): "qpos", "qvel", "effort" (7 each, the follower as its
 servos report it: quantised encoder / velocity, current-like torque in N*m) and "env_state".
@@ -38,6 +43,7 @@ tuple is refused at construction.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import jax
@@ -170,6 +176,10 @@ class ContactTask:
 
     def applied_force(self, data: mjx.Data, info: dict) -> jax.Array:
         return data.qfrc_applied
+
+    def failure_causes(self, final: Mapping[str, np.ndarray],
+                       success: np.ndarray) -> dict[str, np.ndarray] | None:
+        return None
 
     def images(self, data: mjx.Data) -> dict[str, jax.Array]:
         return {}

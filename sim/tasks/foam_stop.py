@@ -13,9 +13,11 @@ the scripted demonstrations' equilibrium (measured figures in README / bench).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sim.tasks import base, teleop
 
@@ -162,3 +164,39 @@ class FoamStop(base.ContactTask):
                 "force": info["force"], "compression": self.compression(data),
                 "max_compression": info["max_compression"], "tcp_speed": info["tcp_speed"],
                 "in_contact": info["force"] > cfg.force_band[0], "pushed_through": pushed_through}
+
+    def failure_causes(self, final: Mapping[str, np.ndarray],
+                       success: np.ndarray) -> dict[str, np.ndarray]:
+        """Why each failed episode failed: {cause: (N,) bool}, every failure under exactly one
+        cause (the first that holds, in this order), successes under none.
+
+        `final`: the episodes' final metrics (`task_metrics` at the episode's end, as
+        EvalOutcomes.final keeps them); `success`: their "success". Each cause is a term of the
+        success definition itself, with the task's own limits, so no new threshold:
+
+        1. "simulation NaN": the state went non-finite; the base task fails every success metric
+           then (its other metrics are NaN, so no later cause could be read from them).
+        2. "pushed through": the compression exceeded `max_compression` at some point (the
+           task's `pushed_through`), which fails the episode whatever followed.
+        3. "floating / stopped short": final force <= `force_band[0]` (not `in_contact`): above
+           the foam, or touching it too lightly to be in the band.
+        4. "pressing too hard": final force >= `force_band[1]`.
+        5. "not at rest": force in the band, TCP speed >= `rest_speed`.
+        Causes 3-5 each break the rest condition (speed < rest_speed with the force strictly
+        inside the band) on the last tick, which resets the rest count, so each alone fails.
+        6. "at rest too briefly": what remains of the failures, by the definition exactly: at
+           rest in the band on the last tick, but for fewer than `rest_seconds`.
+        """
+        cfg = self.config
+        failed = ~np.asarray(success, bool)
+        terms = {"simulation NaN": final["nan"],
+                 "pushed through": final["pushed_through"],
+                 "floating / stopped short": ~final["in_contact"],
+                 "pressing too hard": final["force"] >= cfg.force_band[1],
+                 "not at rest": final["tcp_speed"] >= cfg.rest_speed}
+        causes, left = {}, failed
+        for cause, holds in terms.items():
+            causes[cause] = left & np.asarray(holds, bool)
+            left = left & ~causes[cause]
+        causes["at rest too briefly"] = left
+        return causes

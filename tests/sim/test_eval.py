@@ -119,7 +119,7 @@ def policy_eval(tmp_path_factory):
     run = _save_run(tmp_path_factory.mktemp("policy"), cfg, _near_home_stats(cfg))
     result = sim_eval.evaluate_checkpoint(run, task="foam_stop", episodes=P, record=TRACED,
                                           show_progress=False)
-    return run, {k: np.asarray(v) for k, v in result.traces.items()}
+    return run, {k: np.asarray(v) for k, v in result.traces.items()}, result.outcomes
 
 
 @pytest.mark.slow
@@ -183,7 +183,7 @@ def test_in_scan_temporal_ensembling_equals_runtime(policy_eval):
     by the runtime (Policy.load + infer_chunk, outside any scan) on the same observations."""
     from actjax.policy import Policy
 
-    run, tr = policy_eval
+    run, tr, _ = policy_eval
     T = tr["action"].shape[1]
     runtime = Policy.load(run)
     chunks = np.stack([runtime.infer_chunk({k: tr[k][:, t] for k in runtime.config.model.obs_keys()})
@@ -192,6 +192,24 @@ def test_in_scan_temporal_ensembling_equals_runtime(policy_eval):
     np.testing.assert_allclose(tr["action"], want, atol=2e-5, rtol=1e-5)
     # ensembling really averages: later actions differ from the newest chunk's first entry
     assert np.abs(tr["action"][:, 5] - chunks[5][:, 0]).max() > 1e-6
+
+
+# Foam Stop's metrics besides "success" (FoamStop.task_metrics) and the base task's "nan"
+FOAM_FINAL = ["compression", "force", "in_contact", "max_compression", "nan", "pushed_through",
+              "tcp_speed"]
+
+
+@pytest.mark.slow
+def test_evaluation_keeps_the_final_task_metrics(policy_eval):
+    """Every other scalar metric at the episode's end, one value per episode, and from them the
+    task's failure causes: each failed episode under exactly one."""
+    *_, roll = policy_eval
+    assert sorted(roll.final) == FOAM_FINAL
+    assert all(v.shape == (P,) for v in roll.final.values())
+    assert roll.final["in_contact"].dtype == bool and roll.final["force"].dtype == np.float32
+    causes = TASKS["foam_stop"]().failure_causes(roll.final, roll.success["success"])
+    np.testing.assert_array_equal(sum(v.astype(int) for v in causes.values()),
+                                  ~roll.success["success"])
 
 
 @pytest.mark.slow

@@ -287,6 +287,10 @@ def test_a_run_evaluated_with_its_task_matches_it_evaluated_alone(chain):
     np.testing.assert_array_equal(alone.outcomes.modes, grouped.modes)
     np.testing.assert_array_equal(alone.outcomes.success["success"], grouped.success["success"])
     np.testing.assert_allclose(alone.outcomes.force_x, grouped.force_x, rtol=2e-3, atol=2e-2)
+    # the final task metrics ride the many-runs path too, and the report tables their causes
+    assert sorted(grouped.final) == sorted(alone.outcomes.final) and "force" in grouped.final
+    np.testing.assert_array_equal(alone.outcomes.final["in_contact"], grouped.final["in_contact"])
+    assert "## Failure causes" in (a / "results.md").read_text()
 
 
 @pytest.mark.slow

@@ -1,22 +1,25 @@
 """foam_stop: jitted reset/step, shapes, finite scripted episodes, randomisation, hidden heights,
-scripted-demo success and the contact in the effort reading at every height."""
+scripted-demo success, the contact in the effort reading at every height and the failure causes."""
 
 import numpy as np
 import pytest
 import task_checks as checks
 
+from sim.tasks import make
 from sim.wrench import episode_wrench
 
 NAME = "foam_stop"
-pytestmark = pytest.mark.slow  # compiles the task's rollout program once per session
+# the slow tests compile the task's rollout program once per session
 
 
+@pytest.mark.slow
 def test_reset_and_step_are_jitted_with_architecture_shapes(demos, resets):
     task, states = resets(NAME)
     checks.check_reset_step_shapes(task, states)
     checks.check_rollout_finite(demos(NAME))  # the rollout scans the jitted step
 
 
+@pytest.mark.slow
 def test_pose_is_randomised_and_height_hidden(resets):
     task, states = resets(NAME)
     pose = checks.check_pose_randomised(task, states)
@@ -33,6 +36,7 @@ def test_pose_is_randomised_and_height_hidden(resets):
         assert abs(pose[modes == i, 0].mean() - task.config.center[0]) < 0.01
 
 
+@pytest.mark.slow
 def test_scripted_operator_stops_at_light_contact(demos):
     d = demos(NAME)
     checks.check_demo_success(d)
@@ -43,6 +47,7 @@ def test_scripted_operator_stops_at_light_contact(demos):
     assert (m["max_compression"] < d["task"].config.max_compression).all()
 
 
+@pytest.mark.slow
 def test_effort_registers_the_contact_at_every_height(demos):
     """The effort reading, gravity removed through the wrench proxy (J^T)^+ (tau - g), shows the
     tool pressing down at rest on every block height, and nothing while hovering above it."""
@@ -63,3 +68,30 @@ def test_effort_registers_the_contact_at_every_height(demos):
         # friction it was -0.7 +- 0.5 N); the contact itself stands 5.9 N or more above it
         assert abs(hover) < 5.0, (i, modes[i], hover)
         assert rest - hover < -2.5, (i, modes[i], hover, rest, d["metrics"]["force"][i])
+
+
+def test_failure_causes_name_the_broken_term_once_each():
+    """Each failure falls under exactly one cause, the first that holds; the band's edges fail as
+    the success definition says (force strictly inside, speed strictly below rest_speed)."""
+    task = make(NAME)
+    cfg = task.config
+    lo, hi = cfg.force_band
+    inside, still = (lo + hi) / 2, cfg.rest_speed / 10
+    episodes = [  # (force, speed, pushed through, went NaN, success), the cause expected
+        ((inside, still, False, False, True), None),
+        ((np.nan, np.nan, False, True, False), "simulation NaN"),
+        ((0.0, still, True, False, False), "pushed through"),  # also floating: pushed first
+        ((lo, still, False, False, False), "floating / stopped short"),
+        ((hi, cfg.rest_speed, False, False, False), "pressing too hard"),  # also moving
+        ((inside, cfg.rest_speed, False, False, False), "not at rest"),
+        ((inside, still, False, False, False), "at rest too briefly"),
+    ]
+    force, speed, pushed, nan, success = (np.array(col) for col in zip(*(e for e, _ in episodes), strict=True))
+    final = {"force": force.astype(np.float32), "tcp_speed": speed.astype(np.float32),
+             "pushed_through": pushed, "nan": nan, "in_contact": force > lo,  # as task_metrics
+             "max_compression": np.where(pushed, 2 * cfg.max_compression, 0.0).astype(np.float32)}
+    causes = task.failure_causes(final, success)
+    assert list(causes) == ["simulation NaN", "pushed through", "floating / stopped short",
+                            "pressing too hard", "not at rest", "at rest too briefly"]
+    for i, (_, want) in enumerate(episodes):
+        assert [c for c, v in causes.items() if v[i]] == ([want] if want else []), i

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from sim.report import (
     OPERATOR,
     EvalOutcomes,
     equilibrium_errors,
+    failure_rows,
     markdown_table,
     paper_cells,
     paper_markdown,
@@ -223,3 +225,53 @@ def test_foam_episodes_of_a_mode_without_demos_are_left_out(tmp_path):
     md = files["md"].read_text()
     assert "no demonstrations of mode(s) h8" in md and "foam_png" in files
     assert {r["mode"] for r in json.loads(files["json"].read_text())["equilibrium"]} == {"h4", "h6"}
+
+
+def _with_final(n=4):
+    force = np.linspace(0.0, 12.0, n)
+    return EvalOutcomes("foam_stop", "act", np.array(["h4", "h6"] * (n // 2)),
+                        {"success": force > 5.0},
+                        final={"force": force, "in_contact": force > 2.5, "attempts": np.arange(n)})
+
+
+def test_final_metrics_round_trip_slice_and_old_files_have_none(tmp_path):
+    r = _with_final()
+    assert r.final["in_contact"].dtype == bool and r.final["attempts"].dtype == np.float32
+    back = EvalOutcomes.load(r.save(tmp_path / "r.npz"))
+    assert sorted(back.final) == ["attempts", "force", "in_contact"]
+    assert back.final["in_contact"].dtype == bool and back.final["force"].dtype == np.float32
+    np.testing.assert_allclose(back.final["force"], [0.0, 4.0, 8.0, 12.0])
+    kept = back.select(back.modes == "h6")
+    np.testing.assert_array_equal(kept.final["force"], [4.0, 12.0])
+    np.testing.assert_array_equal(kept.final["in_contact"], [True, True])
+    with pytest.raises(ValueError, match="final metric 'force'"):
+        replace(r, final={"force": np.zeros(3)})
+    # a file as written before `final` existed: meta, modes and the success arrays only
+    meta = {"task": "foam_stop", "variant": "act", "train_seed": 0, "eval_seed": 0, "extra": {},
+            "metrics": ["success"]}
+    np.savez_compressed(tmp_path / "old.npz", meta=np.array(json.dumps(meta)),
+                        modes=np.array(["h4", "h6"]), success__success=np.array([True, False]))
+    old = EvalOutcomes.load(tmp_path / "old.npz")
+    assert old.final == {} and old.select(old.modes == "h4").final == {}
+
+
+def test_failure_cause_table_for_outcomes_that_carry_final_metrics(tmp_path):
+    def causes(final, success):  # a task's breakdown: too light, else anything else
+        light = ~success & ~final["in_contact"]
+        return {"too light": light, "other": ~success & ~light}
+
+    old = replace(_with_final(), final={})  # rollouts written before `final`: no breakdown
+    rows = failure_rows([_with_final(), _with_final(), old, _bottle("act", 8, 2)],
+                        {"foam_stop": causes, "bottle_press": lambda final, success: None})
+    by = {r.mode: r for r in rows}
+    assert sorted(by) == ["h4", "h6"]  # only foam_stop's, seeds pooled, the old file left out
+    assert (by["h4"].n, by["h4"].failed, by["h4"].causes) == (4, 2, {"too light": 2, "other": 0})
+    assert (by["h6"].failed, by["h6"].causes) == (2, {"too light": 0, "other": 2})
+    assert by["h6"].median_force == pytest.approx(8.0)  # of all episodes: 4, 12, 4, 12
+    md = write_report([_with_final(), _bottle("act", 8, 2)], tmp_path / "new", print_tables=False,
+                      failure_causes={"foam_stop": causes})["md"].read_text()
+    assert "## Failure causes" in md
+    assert "| act | h4 | 2 | 1 | 1 | 0 | 4.00 |" in md and "| act | h6 | 2 | 1 | 0 | 1 | 8.00 |" in md
+    md = write_report([old], tmp_path / "old", print_tables=False,
+                      failure_causes={"foam_stop": causes})["md"].read_text()
+    assert "Failure causes" not in md
