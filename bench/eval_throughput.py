@@ -5,8 +5,10 @@
 
 Times `sim.eval`'s one jitted program (vmap over N envs, lax.scan over the episode, the policy's
 chunk inference + temporal ensembling every step, the task's physics substeps, metrics and the
-Foam Stop Fₓ trace) on a registered state-only config with random weights: throughput does not
-depend on the weights. Reports compile time, the best of `--repeats` timed runs and
+Foam Stop Fₓ trace) on a registered config with random weights: throughput does not depend on
+the weights. A camera config (`--config bottle_press_hidden_pose_act_tau_cam`) renders its frames on
+the host every control step (sim.render.HostRenderer, the path sim.eval takes for image policies),
+so its rate is the physics, the render and the policy together. Reports compile time, the best of `--repeats` timed runs and
 control steps/s = N × T / seconds; one control step = `n_substeps` physics steps. Writes JSON to
 $OUT (device machine) or bench/results/.
 """
@@ -51,6 +53,7 @@ def main(argv=None):
     from actjax.policy import Policy
     from sim import eval as sim_eval
     from sim.controllers import policy_controller
+    from sim.render import HostRenderer
     from sim.runs import infer_task
     from sim.tasks import make
 
@@ -62,6 +65,8 @@ def main(argv=None):
     task = make(task_name, **overrides)
     policy = Policy.random_init(config, warmup_batch=None)
     ctrl, params = policy_controller(policy)
+    renderer = (HostRenderer(task, config.model.camera_names, config.model.image_size)
+                if config.model.camera_names else None)
     programs = sim_eval.ProgramCache()
     device = jax.devices()[0]
     rows = []
@@ -69,13 +74,15 @@ def main(argv=None):
         res = sim_eval.evaluate_controller(task, ctrl, params, episodes=n, seed=0,
                                            variant=config.variant.value,
                                            obs_keys=config.model.obs_keys(), show_progress=False,
-                                           programs=programs, program_key="bench", force_x=False)
+                                           programs=programs, program_key="bench", force_x=False,
+                                           renderer=renderer)
         times = [res.seconds_run]
         for _ in range(args.repeats - 1):  # same program, cached
             times.append(sim_eval.evaluate_controller(
                 task, ctrl, params, episodes=n, seed=1, variant=config.variant.value,
                 obs_keys=config.model.obs_keys(), show_progress=False,
-                programs=programs, program_key="bench", force_x=False).seconds_run)
+                programs=programs, program_key="bench", force_x=False,
+                renderer=renderer).seconds_run)
         best = min(times)
         rows.append({"N": n, "T": task.episode_steps, "n_substeps": task.n_substeps,
                      "compile_s": round(res.seconds_compile, 1), "run_s": round(best, 3),
@@ -83,6 +90,7 @@ def main(argv=None):
                      "physics_steps_per_s": round(n * task.episode_steps * task.n_substeps / best),
                      "success_rate_random_policy": float(res.outcomes.success["success"].mean())})
     info = {"config": args.config, "task": task_name, "backend": backend,
+            "cameras": list(config.model.camera_names), "image_size": list(config.model.image_size),
             "device": f"{device.device_kind} ({device.platform})",
             "cpu_count": os.cpu_count(), "loadavg_after": loadavg(), "jax": jax.__version__,
             "python": platform.python_version(), "rows": rows}
