@@ -84,14 +84,16 @@ def main(folder: Path) -> None:
         cells += [rate([r for p, r in at_step.items() if r.variant == v and f"-step{s}." in p.name])
                   for s in steps]
         print(f"| {v} | " + " | ".join(cells) + " |")
-    if any(r.final for r in table.values()):
-        print("\nFailures by cause (all modes):\n")
-        for v in variants:
-            per = [causes([r for r in table.values() if r.variant == v])]
-            per += [causes([r for p, r in at_step.items() if r.variant == v and f"-step{s}." in p.name])
-                    for s in steps]
-            print(f"- {v}: best validation: {per[0]}; "
-                  + "; ".join(f"step {s}: {c}" for s, c in zip(steps, per[1:], strict=True)))
+    lines = []
+    for v in variants:
+        per = [causes([r for r in table.values() if r.variant == v])]
+        per += [causes([r for p, r in at_step.items() if r.variant == v and f"-step{s}." in p.name])
+                for s in steps]
+        if any(per):  # a task without failure causes (or rollouts without final metrics): none
+            lines.append(f"- {v}: best validation: {per[0]}; "
+                         + "; ".join(f"step {s}: {c}" for s, c in zip(steps, per[1:], strict=True)))
+    if lines:
+        print("\nFailures by cause (all modes):\n\n" + "\n".join(lines))
     print(f"\nwrote {folder / 'val_loss.png'}; val loss per run at its best step and at the last: "
           + "; ".join(f"{run.name} {min(val_losses(run)[1]):.3f} / {val_losses(run)[1][-1]:.3f}"
                       for run in runs))
