@@ -69,20 +69,18 @@ def main(argv=None):
                 if config.model.camera_names else None)
     programs = sim_eval.ProgramCache()
     device = jax.devices()[0]
+    def evaluate(n: int, seed: int):
+        return sim_eval.evaluate_controller(task, ctrl, params, episodes=n, seed=seed,
+                                            variant=config.variant.value,
+                                            obs_keys=config.model.obs_keys(), show_progress=False,
+                                            programs=programs, program_key="bench", force_x=False,
+                                            renderer=renderer)
+
     rows = []
     for n in batches:
-        res = sim_eval.evaluate_controller(task, ctrl, params, episodes=n, seed=0,
-                                           variant=config.variant.value,
-                                           obs_keys=config.model.obs_keys(), show_progress=False,
-                                           programs=programs, program_key="bench", force_x=False,
-                                           renderer=renderer)
-        times = [res.seconds_run]
-        for _ in range(args.repeats - 1):  # same program, cached
-            times.append(sim_eval.evaluate_controller(
-                task, ctrl, params, episodes=n, seed=1, variant=config.variant.value,
-                obs_keys=config.model.obs_keys(), show_progress=False,
-                programs=programs, program_key="bench", force_x=False,
-                renderer=renderer).seconds_run)
+        res = evaluate(n, seed=0)
+        # the same program, cached
+        times = [res.seconds_run] + [evaluate(n, seed=1).seconds_run for _ in range(args.repeats - 1)]
         best = min(times)
         rows.append({"N": n, "T": task.episode_steps, "n_substeps": task.n_substeps,
                      "compile_s": round(res.seconds_compile, 1), "run_s": round(best, 3),
