@@ -140,7 +140,8 @@ class ModelConfig:
     # dropout are unchanged, and inference (no dropout) is the same up to rounding. Off by default
     # because of that change. On an H100 (paper config, batch 16; bench/RESULTS.md, 2026-12-24) it
     # took fp32 from 238.5 to 245.3 samples/s, and with train.bf16_params (and two exact changes
-    # that alone gain nothing) the bf16 step from 370.5 to 492.0.
+    # that alone gain nothing) the bf16 step from 370.5 to 492.0; on an H200 alone, without
+    # bf16_params, bf16 from 415.6 to 544.4 (bf16_params alone: 413.7).
     fused_attention: bool = False
 
     def __post_init__(self):
@@ -367,8 +368,9 @@ class TrainConfig:
     # XLA:CPU, tests/actjax/test_train.py). What changes is the state (float32 masters beside bf16
     # kernels: 2 more bytes per kernel weight) and what checkpoints hold (the bf16-rounded
     # kernels, so a float32 inference of such a run uses the rounded kernels). Off by default:
-    # on an H100 (bench/RESULTS.md, 2026-12-24) it was timed only together with
-    # model.fused_attention (370.5 -> 492.0 samples/s, paper config, batch 16), not on its own.
+    # timed on its own on an H200 (bench/RESULTS.md, 2026-12-24) it gains nothing (415.6 ->
+    # 413.7 samples/s, paper config, batch 16); the H100's 370.5 -> 492.0 with
+    # model.fused_attention came from the fused attention.
     bf16_params: bool = False
 
     def __post_init__(self):
