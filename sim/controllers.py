@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import jax
 import jax.numpy as jnp
 
+from actjax.config import RuntimeConfig
 from actjax.policy import Policy, make_chunk_fn
 
 
@@ -90,15 +91,20 @@ class TeleopOrReplay:
         return (ts, t), jnp.where(replay.reshape(replay.shape + (1,)), given, command)
 
 
-def policy_controller(policy: Policy):
+def policy_controller(policy: Policy, runtime: RuntimeConfig | None = None):
     """(controller, params) of a Policy with its norm stats as a traced argument next to the model
-    params, so one compiled program serves every checkpoint of the same config."""
+    params, so one compiled program serves every checkpoint of the same config. `runtime`: how
+    the chunks become actions (ensembling, chunk execution), default the checkpoint's own
+    (sim.sweep.runtime_config makes one from --runtime-set)."""
     config, graphdef = policy.config, policy.graphdef
+    rt = config.runtime if runtime is None else runtime
 
     def chunk_fn(p, obs):
         return make_chunk_fn(config, graphdef, p["norm"])(p["model"], obs)
 
-    ctrl = dataclasses.replace(policy.controller(), chunk_fn=chunk_fn)
+    ctrl = dataclasses.replace(policy.controller(rt.temporal_ensemble,
+                                                 rt.action_steps(config.model.chunk),
+                                                 rt.ensemble_k), chunk_fn=chunk_fn)
     return ctrl, {"model": policy.params, "norm": policy.norm_stats}
 
 

@@ -39,7 +39,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
 import sim  # noqa: F401  (sets the MJX CPU XLA flag before jax initialises)
-from actjax.checkpoint import latest_step
+from actjax.checkpoint import latest_step, read_config
 from actjax.cli import entry_point
 from actjax.policy import Policy
 from sim import tasks as sim_tasks
@@ -49,6 +49,7 @@ from sim.report import EvalOutcomes, FailureCauses, write_report
 from sim.rollout import Rollout, pick_traces
 from sim.runs import EvalError, check_run, load_checked, load_policy
 from sim.seeds import check_eval_seed, eval_keys
+from sim.sweep import runtime_config
 from sim.video import VIDEO_CAMERAS, VIDEO_SIZE, write_rollout_videos
 from sim.wrench import demo_force_x, ee_force_x
 
@@ -185,13 +186,15 @@ def evaluate_controller(task, controller: Controller, params, *, episodes: int, 
 
 def evaluate_checkpoint(run_dir: str | Path, *, task: str | None = None, episodes: int = 50,
                         seed: int = 0, show_progress: bool = True, step: int | None = None,
-                        record: Sequence[str] = (), programs: ProgramCache | None = None
-                        ) -> EvalResult:
+                        record: Sequence[str] = (), programs: ProgramCache | None = None,
+                        runtime_set: Sequence[str] = ()) -> EvalResult:
     """Evaluate a training run's checkpoint (normalisation from the checkpoint) on its sim task;
-    with `programs`, checkpoints of the same config share one compiled program."""
+    with `programs`, checkpoints of the same config share one compiled program. `runtime_set`:
+    FIELD=VALUE settings of the policy runtime (--runtime-set, sim.sweep.runtime_config), e.g.
+    temporal_ensemble=false n_action_steps=10, in place of the checkpoint's own."""
     policy, task_obj, run_dir = load_checked(run_dir, task, step)
-    config = policy.config
-    ctrl, params = policy_controller(policy)
+    config = runtime_config(policy.config, runtime_set)
+    ctrl, params = policy_controller(policy, config.runtime)
     renderer = None
     if config.model.camera_names:
         renderer = HostRenderer(task_obj, config.model.camera_names, config.model.image_size)
@@ -203,16 +206,25 @@ def evaluate_checkpoint(run_dir: str | Path, *, task: str | None = None, episode
                                program_key=("policy", config.model, config.variant, ctrl.chunk,
                                             ctrl.temporal_ensemble, ctrl.ensemble_k,
                                             ctrl.n_action_steps),
-                               extra=run_provenance(run_dir, policy))
+                               extra=run_provenance(run_dir, policy, ctrl))
 
 
-def run_provenance(run_dir: Path, policy: Policy) -> dict:
+def run_provenance(run_dir: Path, policy: Policy, ctrl) -> dict:
     """What a rollout file says of the run it evaluated: the folder, config, dataset, the
     checkpoint step the policy was loaded from (its `.step`: the step restore() read, which may
-    be an older one than best.json names where that one is damaged) and the run's newest step."""
+    be an older one than best.json names where that one is damaged), the run's newest step and
+    how controller `ctrl` played the chunks (a --runtime-set may have changed it)."""
     config = policy.config
     return {"checkpoint": str(run_dir), "config": config.name, "dataset": config.data.path or "",
-            "step": policy.step, "trained_steps": latest_step(run_dir)}
+            "step": policy.step, "trained_steps": latest_step(run_dir),
+            "runtime": runtime_label(ctrl)}
+
+
+def runtime_label(ctrl) -> str:
+    """How a policy controller turns chunks into actions, in --runtime-set's words."""
+    if ctrl.temporal_ensemble:
+        return f"temporal_ensemble=true ensemble_k={ctrl.ensemble_k:g}"
+    return f"temporal_ensemble=false n_action_steps={ctrl.n_action_steps}"
 
 
 # The most worlds one call of an evaluation program steps: on the CPU, XLA:CPU hangs in MJX at
@@ -243,7 +255,8 @@ def _pieces(episodes: int, n_runs: int, max_worlds: int) -> tuple[int, int]:
 def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 50, seed: int = 0,
                   record: Sequence[str] = (), show_progress: bool = True, step: int | None = None,
                   programs: ProgramCache | None = None, max_worlds: int | None = None,
-                  force_x: bool | None = None) -> list[EvalResult]:
+                  force_x: bool | None = None, runtime_set: Sequence[str] = ()
+                  ) -> list[EvalResult]:
     """Evaluate the checkpoints of several training runs of one task in ONE compiled program.
 
     Every run plays the same `episodes` worlds (reset keys from `seed`, as `evaluate_checkpoint`
@@ -253,8 +266,10 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
     compiles once for all of them. The params are arguments: with `programs`, runs of the same
     configs (other seeds, a later chunk's runs) reuse the compile. `task`: a registered name, a
     task object (e.g. with swept physics) or None (the runs' own). More worlds than `max_worlds`
-    (default: `default_max_worlds()`) run as several calls of the program. Returns one EvalResult
-    per run, in order; the compile and run seconds are the whole program's."""
+    (default: `default_max_worlds()`) run as several calls of the program. `runtime_set`:
+    FIELD=VALUE settings of the policy runtime applied to every run's own (evaluate_checkpoint).
+    Returns one EvalResult per run, in order; the compile and run seconds are the whole
+    program's."""
     run_dirs = list(run_dirs)
     if not run_dirs:
         raise EvalError("evaluate_runs needs at least one run folder")
@@ -268,6 +283,7 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
                         "task's runs on their own")
     task = sim_tasks.make(names[0]) if isinstance(task, str) or task is None else task
     policies = [load_policy(d, step) for d, _ in checked]
+    runtimes = [runtime_config(p.config, runtime_set).runtime for p in policies]
     with_cameras = [str(d) for (d, _), p in zip(checked, policies, strict=True)
                     if p.config.model.camera_names]
     if with_cameras:
@@ -281,11 +297,13 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
         record += tuple(k for k in ("qpos", "effort") if k not in record)
 
     groups: dict[Hashable, list[int]] = {}
+    group_of: dict[int, Hashable] = {}
     ctrls, params = {}, {}
     for i, policy in enumerate(policies):
-        ctrl, p = policy_controller(policy)
+        ctrl, p = policy_controller(policy, runtimes[i])
         key = _policy_group_key(policy.config, ctrl)
         groups.setdefault(key, []).append(i)
+        group_of[i] = key
         ctrls.setdefault(key, ctrl)
         params[i] = p
     # groups in a fixed order (not the runs'): the same runs in any order reuse one program
@@ -363,7 +381,8 @@ def evaluate_runs(run_dirs: Sequence[str | Path], *, task=None, episodes: int = 
                             {k: v[b] for k, v in success.items()},
                             force_x=run_traces.get("force_x"), train_seed=config.train.seed,
                             eval_seed=seed,
-                            extra={"episode_steps": n_steps, **run_provenance(run_dir, policy)},
+                            extra={"episode_steps": n_steps,
+                                   **run_provenance(run_dir, policy, ctrls[group_of[i]])},
                             final={k: v[b] for k, v in final.items()})
         results[i] = EvalResult(roll, t1 - t0, t2 - t1, episodes * n_steps, run_traces,
                                 {k: v[b] for k, v in fields.items()})
@@ -418,6 +437,10 @@ class Args:
     contact force under them; rendered on the host, about 0.1-0.2 s per frame on a CPU)."""
     video_cameras: str = ",".join(VIDEO_CAMERAS)
     video_size: str = "x".join(map(str, VIDEO_SIZE))
+    runtime_set: tuple[str, ...] = ()
+    """FIELD=VALUE settings of the policy runtime (actjax.config.RuntimeConfig) in place of the
+    checkpoint's, e.g. temporal_ensemble=false n_action_steps=10 (chunk execution, re-query every
+    10 steps) or ensemble_k=0.1."""
 
 
 RESULT_FILES = ("success.json", "results.md")  # write_report's: a folder holding them has results
@@ -474,10 +497,11 @@ def main(argv: Sequence[str] | None = None) -> EvalResult:
     console = Console()
     # Everything that can refuse this evaluation does so before it runs.
     run_dir, task = check_run(args.checkpoint, args.task, args.step)
+    runtime_config(read_config(run_dir, args.step), args.runtime_set)
     out = output_dir(args, run_dir, task)
     try:
         res = evaluate_checkpoint(run_dir, task=task, episodes=args.episodes, seed=args.seed,
-                                  step=args.step,
+                                  step=args.step, runtime_set=args.runtime_set,
                                   record=("sim_qpos", "force") if args.video else ())
     except BaseException:
         with contextlib.suppress(OSError):

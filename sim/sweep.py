@@ -4,6 +4,7 @@
     python -m sim.experiment --task-set servo=sysid_p --sweep servo.latency_ticks=0,1
     python -m sim.experiment --sweep servo.current_noise=x0,x1,x3 demos=20,50,100   # two sweeps
     python -m sim.experiment --config-set model.hidden_dim=16 train.val_every=10
+    python -m sim.trace --runtime-set temporal_ensemble=false n_action_steps=10 --runs ...
 
 A FIELD is a path of dataclass fields into a frozen config: `servo.current_noise` is the
 `current_noise` of the task config's `servo`; a bare servo field (`position_p_gain`, as sim.cue
@@ -13,7 +14,12 @@ writes it) means `servo.<field>`. A VALUE is parsed by the type of the value it 
   ×3). A per-joint field (a tuple of 7) takes one number for every joint or `xK` for each;
 * `true` / `false` for a flag; a preset name for `servo` (sim.servo.PRESETS: `xm_motor`, the
   tasks' default, or `sysid_p`, plug_insert's);
+* `none` for a field that may hold None; a number for such a field that holds None now
+  (`n_action_steps=10` where the chunk was played whole), read by the field's declared type;
 * the config's own checks apply (`servo.latency_ticks=2` is refused: the bus model has 0 or 1).
+
+`--runtime-set` FIELDs are the policy runtime's (actjax.config.RuntimeConfig: temporal_ensemble,
+ensemble_k, n_action_steps), applied at evaluation to each run's own config (`runtime_config`).
 
 `demos` is the study's own setting (demonstrations per dataset), not a config field: sweeps
 over it (`demos=20,50,100`) and over task-config fields are what `Sweep` holds. Every swept
@@ -24,6 +30,8 @@ and evaluations (sim.experiment).
 from __future__ import annotations
 
 import dataclasses
+import typing
+from collections.abc import Sequence
 from typing import Any
 
 from actjax.cli import UserError
@@ -91,6 +99,25 @@ def _fields(obj) -> list[str]:
     return [f.name for f in dataclasses.fields(obj)]
 
 
+def _optional_number(obj, field: str):
+    """The number type (int / float) that an `X | None` field `field` of dataclass `obj` declares,
+    or None: such a field holding None tells by its value neither that it takes numbers nor which."""
+    declared = typing.get_type_hints(type(obj)).get(field)
+    kinds = [t for t in typing.get_args(declared) if t in (int, float)]
+    return kinds[0] if len(kinds) == 1 and type(None) in typing.get_args(declared) else None
+
+
+def _parse_optional(text: str, kind: type, where: str):
+    """`text` as None (`none`) or a `kind` number for a field that holds None now (xK has no
+    value to multiply)."""
+    if text.lower() == "none":
+        return None
+    if text.lower().startswith("x"):
+        raise SettingError(f"{where}={text}: the field holds None now, so there is nothing to "
+                           f"multiply; give a number or none")
+    return _parse_number(text, kind(0), where)
+
+
 def assign(obj, path: str, text: str, *, what: str):
     """Frozen dataclass `obj` with the field at dotted `path` set from `text` (checked by the
     config's own __post_init__)."""
@@ -110,6 +137,8 @@ def assign(obj, path: str, text: str, *, what: str):
             raise SettingError(f"{what}: {head} is a {type(old).__name__}, not a section with "
                                f"fields (drop .{rest})")
         new = assign(old, rest, text, what=what)
+    elif old is None and (kind := _optional_number(obj, head)) is not None:
+        new = _parse_optional(text, kind, what)
     else:
         new = parse_value(text, old, what, head)
     try:
@@ -143,6 +172,25 @@ def run_config(config, assignments=()):
     `train.val_every`, ...)."""
     for field, value in assignments:
         config = assign(config, field, value, what=f"--config-set {field}={value}")
+    return config
+
+
+def runtime_config(config, settings: Sequence[str] = ()):
+    """actjax Config `config` with its runtime (RuntimeConfig) set by every FIELD=VALUE of
+    `settings` (--runtime-set), checked against the model (n_action_steps <= chunk). A setting the
+    chosen mode would ignore is refused: n_action_steps with temporal ensembling (it queries
+    every step), ensemble_k without it."""
+    given = [split_assignment(text, "--runtime-set") for text in settings]
+    for field, value in given:
+        config = assign(config, f"runtime.{field}", value, what=f"--runtime-set {field}")
+    named = {field.split(".")[0] for field, _ in given}
+    rt = config.runtime
+    if rt.temporal_ensemble and "n_action_steps" in named:
+        raise SettingError("--runtime-set n_action_steps applies to chunk execution; with temporal "
+                           "ensembling every step queries the policy: add temporal_ensemble=false")
+    if not rt.temporal_ensemble and "ensemble_k" in named:
+        raise SettingError("--runtime-set ensemble_k weighs the temporal ensemble, which "
+                           "temporal_ensemble=false turns off: drop one of the two")
     return config
 
 

@@ -1,6 +1,7 @@
 """Per-step traces of the operator, open-loop replays and trained policies in the same worlds.
 
     python -m sim.trace --runs RUN_A RUN_B ... [--episodes 12] [--seed 0] [--out DIR]
+                        [--task-set FIELD=VALUE ...] [--runtime-set FIELD=VALUE ...]
 
 The worlds are an evaluation's (sim.seeds.eval_keys(seed, episodes)), so every source below plays
 the same boards, bottles, ...:
@@ -9,7 +10,9 @@ the same boards, bottles, ...:
                   cue report's follower replay, sim.cue)
   replay_next     follower_{t+1} at step t: exactly what an ACT-o policy is trained to command
                   (actjax.dataset.sampler: targets follower t+1..t+k), played open loop
-  <variant>       each run's policy closed loop (sim.eval.evaluate_runs, one program for all)
+  <variant>       each run's policy closed loop (sim.eval.evaluate_runs, one program for all),
+                  its chunks played as its config's runtime says or as --runtime-set sets it
+                  (temporal_ensemble=false n_action_steps=10: chunk execution; sim.sweep)
 Per control step it records the command, the follower joints (the lag is their difference), the
 effort, the TCP, the task's force, and the task's info fields `info_keys` (board_wipe: the eraser
 face along the stroke and the per-cell removal work). Output: trace_<task>.png (one episode per
@@ -34,6 +37,7 @@ import sim  # noqa: F401  (sets XLA_FLAGS before jax initialises)
 import jax
 import numpy as np
 
+from actjax.checkpoint import read_config
 from actjax.cli import UserError, entry_point
 from sim import robot as robot_lib
 from sim.cue import _versions, shift_earlier
@@ -98,13 +102,15 @@ def run_labels(runs: Sequence[tuple[str, int | None]]) -> list[str]:
 
 
 def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, seed: int = 0,
-            lead_offset: bool = False, progress=print) -> dict[str, dict[str, np.ndarray]]:
+            lead_offset: bool = False, progress=print, runtime_set: Sequence[str] = ()
+            ) -> dict[str, dict[str, np.ndarray]]:
     """source -> {"traces": {name: (N, T, ...)}, "metrics": {name: (N,)}, "modes": (N,)} for the
     demo, the two replays and every run (named by its variant), all in the worlds of
     eval_keys(seed, episodes). `lead_offset`: also every follower-target run with the demos'
     mean lag (`demo_lag`) added to its commands ("<variant>+lag", LeadOffset), a counterfactual:
     the lead a follower target lacks. The policies run in `task`'s physics, whatever they were
-    trained in (a counterfactual where the two differ)."""
+    trained in (a counterfactual where the two differ); `runtime_set`: FIELD=VALUE settings of
+    every policy's runtime (sim.sweep.runtime_config), the +lag ones' too."""
     task_name = task.name
     info = tuple(f"info:{k}" for k in INFO_KEYS.get(task_name, ()))
     names = BASE + info
@@ -127,7 +133,7 @@ def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, se
     if run_dirs:
         progress(f"{task_name}: {len(run_dirs)} policies closed loop ...")
         results = evaluate_runs(run_dirs, task=task, episodes=episodes, seed=seed, record=names,
-                                max_worlds=MAX_WORLDS)
+                                max_worlds=MAX_WORLDS, runtime_set=runtime_set)
         names_of = list(task.mode_names)
         labels = run_labels([(r.outcomes.variant, r.outcomes.train_seed) for r in results])
         for r, label in zip(results, labels, strict=True):
@@ -143,12 +149,13 @@ def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, se
                     continue
                 variant = f"{label}+lag"
                 progress(f"{task_name}: {variant} (offset {np.round(offset, 3).tolist()} rad) ...")
-                ctrl, params = policy_controller(policy)
+                runtime = sim_sweep.runtime_config(policy.config, runtime_set).runtime
+                ctrl, params = policy_controller(policy, runtime)
                 r = evaluate_controller(task, LeadOffset(ctrl), {"policy": params, "offset": offset},
                                         episodes=episodes, seed=seed, variant=variant,
                                         obs_keys=policy.config.model.obs_keys(), record=names,
                                         show_progress=False, programs=programs,
-                                        program_key=("lead_offset", policy.config.model))
+                                        program_key=("lead_offset", policy.config.model, runtime))
                 out[variant] = {"traces": r.traces, "metrics": dict(r.outcomes.success),
                                 "modes": np.array([names_of.index(m) for m in r.outcomes.modes]),
                                 "offset": offset}
@@ -364,6 +371,10 @@ class Args:
     task_set: tuple[str, ...] = ()
     """FIELD=VALUE settings of the task config (sim.sweep), e.g. servo.position_p_gain=400: the
     physics of a swept study point, for the demos, the replays and the policies alike."""
+    runtime_set: tuple[str, ...] = ()
+    """FIELD=VALUE settings of every policy's runtime (actjax.config.RuntimeConfig, sim.sweep), e.g.
+    temporal_ensemble=false n_action_steps=10 (chunk execution, a query every 10 steps) or
+    ensemble_k=0.1; default: each run's own."""
     out: str = "runs/trace"
 
 
@@ -380,10 +391,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         raise TraceError(f"give runs of one task or --task (got {sorted(tasks) or 'none'})")
     task_name = tasks.pop()
     task = build_task(task_name, args.task_set)
+    runtimes = {str(r): sim_sweep.runtime_config(read_config(check_run(r)[0]), args.runtime_set).runtime
+                for r in args.runs}  # refused here, before anything compiles
     if not 1 <= args.episodes * max(1, len(args.runs)) <= MAX_WORLDS:
         raise TraceError(f"--episodes × runs must be in [1, {MAX_WORLDS}] on a CPU")
     data = collect(task, args.runs, args.episodes, args.seed, lead_offset=args.lead_offset,
-                   progress=console.print)
+                   progress=console.print, runtime_set=args.runtime_set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     modes = data["demo"]["modes"]
@@ -391,7 +404,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if episode is None:
         hit = np.flatnonzero(modes == args.mode)
         episode = int(hit[0]) if len(hit) else 0
-    summary = {"meta": {**_versions(), "args": dataclasses.asdict(args), "episode_plotted": episode},
+    summary = {"meta": {**_versions(), "args": dataclasses.asdict(args), "episode_plotted": episode,
+                        "runtime": {r: dataclasses.asdict(rt) for r, rt in runtimes.items()}},
                "sources": summarize(task, data)}
     (out / f"trace_{task_name}.json").write_text(json.dumps(summary, indent=1))
     np.savez_compressed(out / f"trace_{task_name}.npz", **{

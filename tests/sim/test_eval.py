@@ -206,6 +206,27 @@ def test_in_scan_temporal_ensembling_equals_runtime(policy_eval):
 
 
 @pytest.mark.slow
+def test_runtime_set_plays_the_chunks_open_loop(policy_eval, tiny_programs):
+    """--runtime-set temporal_ensemble=false n_action_steps=3: the policy is queried at steps
+    0, 3, 6, ... and plays each chunk's first three actions open loop, whatever the checkpoint's
+    runtime (temporal ensembling) says; the rollouts say how they were played."""
+    from actjax.policy import Policy
+
+    run, *_ = policy_eval
+    result = sim_eval.evaluate_checkpoint(run, task="foam_stop", episodes=P, record=TRACED,
+                                          show_progress=False, programs=tiny_programs,
+                                          runtime_set=("temporal_ensemble=false", "n_action_steps=3"))
+    tr = {k: np.asarray(v) for k, v in result.traces.items()}
+    runtime = Policy.load(run)
+    T, steps = tr["action"].shape[1], 3
+    for query in range(0, T, steps):
+        chunk = runtime.infer_chunk({k: tr[k][:, query] for k in runtime.config.model.obs_keys()})
+        played = tr["action"][:, query:query + steps]
+        np.testing.assert_allclose(played, chunk[:, :played.shape[1]], atol=2e-5, rtol=1e-5)
+    assert result.outcomes.extra["runtime"] == "temporal_ensemble=false n_action_steps=3"
+
+
+@pytest.mark.slow
 def test_the_rollouts_name_the_step_loaded_past_a_damaged_best(tmp_path, tiny_programs):
     """best.json names step 2, whose folder is there but whose params are gone: the evaluation
     warns, runs step 1, and its rollouts say step 1 (they said 2: sim.runs re-derived the step
@@ -343,6 +364,10 @@ def test_read_only_run_keeps_its_evaluation(foam_run, fake_eval, tmp_path, monke
     (["--task", "board_wipe"], r"--task board_wipe: the checkpoint was trained for task 'foam_stop'"),
     (["--seed", "-1"], r"--seed must be >= 0 \(got -1\)"),
     (["--episodes", "0"], r"--episodes must be >= 1"),
+    (["--runtime-set", "chunk_steps=4"], r"--runtime-set chunk_steps: RuntimeConfig has no field "
+     r"'chunk_steps'; its fields: temporal_ensemble, ensemble_k, n_action_steps"),
+    (["--runtime-set", "temporal_ensemble=false", "n_action_steps=9"],
+     r"runtime.n_action_steps \(9\) exceeds model.chunk \(8\)"),
 ])
 def test_mismatches_are_one_line_before_running(foam_run, fake_eval, capsys, args, match):
     from actjax.cli import entry_point

@@ -7,7 +7,7 @@ import pytest
 from actjax.config import get_config
 from sim import servo as servo_lib
 from sim.experiment import Args, dataset_path, study_points
-from sim.sweep import SettingError, Sweep, run_config, task_config
+from sim.sweep import SettingError, Sweep, run_config, runtime_config, task_config
 from sim.tasks import TASKS
 from sim.tasks.board_wipe import BOARD_FACE, ERASER_SITE
 
@@ -55,6 +55,29 @@ def test_training_settings_by_dotted_name():
     assert (cfg.model.hidden_dim, cfg.model.n_heads, cfg.train.lr) == (16, 2, 1e-3)
     with pytest.raises(SettingError, match="n_heads"):  # ModelConfig's own check: 16 % 3
         run_config(get_config("foam_stop_act"), [("model.hidden_dim", "16"), ("model.n_heads", "3")])
+
+
+def test_runtime_settings_by_field_name():
+    """--runtime-set (sim.eval, sim.trace): chunk execution in place of the temporal ensemble; a
+    number for n_action_steps, which holds None (the whole chunk) until set."""
+    base = get_config("board_wipe_act_o")
+    rt = runtime_config(base, ["temporal_ensemble=false", "n_action_steps=10"]).runtime
+    assert (rt.temporal_ensemble, rt.n_action_steps, rt.action_steps(base.model.chunk)) == (False, 10, 10)
+    rt = runtime_config(base, ["temporal_ensemble=false"]).runtime
+    assert rt.action_steps(base.model.chunk) == base.model.chunk  # the whole chunk open loop
+    assert runtime_config(base, ["ensemble_k=0.1"]).runtime.ensemble_k == 0.1
+    assert runtime_config(base, []) == base
+    with pytest.raises(SettingError, match=r"no field 'steps'; its fields: temporal_ensemble, "
+                                           r"ensemble_k, n_action_steps"):
+        runtime_config(base, ["steps=10"])
+    with pytest.raises(SettingError, match="add temporal_ensemble=false"):  # else silently ignored
+        runtime_config(base, ["n_action_steps=10"])
+    with pytest.raises(SettingError, match="drop one of the two"):
+        runtime_config(base, ["temporal_ensemble=false", "ensemble_k=0.1"])
+    with pytest.raises(SettingError, match="nothing to multiply"):
+        runtime_config(base, ["temporal_ensemble=false", "n_action_steps=x2"])
+    with pytest.raises(SettingError, match="whole numbers"):
+        runtime_config(base, ["temporal_ensemble=false", "n_action_steps=2.5"])
 
 
 def test_each_swept_value_is_its_own_point_and_the_base_value_is_the_base_study(tmp_path):
