@@ -179,10 +179,8 @@ def effort_r2(eps: Episodes, kp) -> dict[str, list[float]]:
     return {"lag": r_lag, "lag_and_velocity": r_both}
 
 
-def tool_stiffness(task, kp, qpos7: np.ndarray) -> dict[str, float]:
-    """Static translational stiffness at the TCP [N/m] of joint stiffnesses `kp` at pose qpos7:
-    K = (J K_q^-1 J^T)^-1 with J the TCP's positional Jacobian over the 6 arm joints (moments
-    free). Returns its vertical value, its value along the tool axis and its smallest eigenvalue."""
+def _tcp_kinematics(task, qpos7: np.ndarray) -> tuple[mujoco.MjData, np.ndarray]:
+    """(MjData at pose qpos7, (3, 6) positional TCP Jacobian over the six arm joints)."""
     m, rb = task.mj_model, task.robot
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(rb.full_qpos(m.qpos0, np.asarray(qpos7, np.float64)))
@@ -190,7 +188,21 @@ def tool_stiffness(task, kp, qpos7: np.ndarray) -> dict[str, float]:
     mujoco.mj_comPos(m, d)
     jacp = np.zeros((3, m.nv))
     mujoco.mj_jacSite(m, d, jacp, None, rb.tcp_site)
-    jp = jacp[:, rb.arm_dof_adr]
+    return d, jacp[:, rb.arm_dof_adr]
+
+
+def tcp_jacobian(task, qpos7: np.ndarray) -> np.ndarray:
+    """(3, 6) positional TCP Jacobian over the six arm joints at pose qpos7 (a joint-space lag
+    J @ dq is the TCP displacement it amounts to)."""
+    return _tcp_kinematics(task, qpos7)[1]
+
+
+def tool_stiffness(task, kp, qpos7: np.ndarray) -> dict[str, float]:
+    """Static translational stiffness at the TCP [N/m] of joint stiffnesses `kp` at pose qpos7:
+    K = (J K_q^-1 J^T)^-1 with J the TCP's positional Jacobian over the 6 arm joints (moments
+    free). Returns its vertical value, its value along the tool axis and its smallest eigenvalue."""
+    rb = task.robot
+    d, jp = _tcp_kinematics(task, qpos7)
     compliance = jp @ np.diag(1.0 / np.asarray(kp, np.float64)[:6]) @ jp.T
     tool_axis = d.site_xmat[rb.tcp_site].reshape(3, 3)[:, 0]
     return {"vertical": float(1.0 / compliance[2, 2]),
