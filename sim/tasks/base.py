@@ -74,6 +74,12 @@ class TaskConfig:
     episode_seconds: float = 6.0
     solver_iterations: int = 4  # capped: under vmap the solver runs until the slowest world converges
     ls_iterations: int = 8
+    # MuJoCo's frictional-to-normal constraint impedance ratio (<option impratio>). At 1, MuJoCo's
+    # default, a soft contact's friction gives way under a sustained tangential load below
+    # mu * F_n and creeps at a rate that grows with that load; larger values make friction
+    # "harder" than the normal force "without increasing the actual friction coefficient" (MuJoCo
+    # XML reference, option/impratio). Each task's default says why (plug_insert: 10).
+    impratio: float = 1.0
     # The servo law (sim/servo.py PRESETS): the X-series motor model; servo=servo.preset("sysid_p")
     # (--task-set servo=sysid_p, sim.cue --servo sysid_p) is the sysID P law, for comparison
     servo: servo_lib.ServoLaw = servo_lib.MotorServoConfig()
@@ -97,6 +103,8 @@ class TaskConfig:
     observe_pose: bool = True
 
     def __post_init__(self):
+        if self.impratio <= 0:
+            raise ValueError(f"{type(self).__name__}.impratio must be > 0, got {self.impratio}")
         if min(self.pose_noise_episode + self.pose_noise_step) < 0:
             raise ValueError(f"pose noise std must be >= 0, got pose_noise_episode="
                              f"{self.pose_noise_episode}, pose_noise_step={self.pose_noise_step}")
@@ -145,6 +153,7 @@ class ContactTask:
         self.mj_model.opt.timestep = cfg.sim_dt
         self.mj_model.opt.iterations = cfg.solver_iterations
         self.mj_model.opt.ls_iterations = cfg.ls_iterations
+        self.mj_model.opt.impratio = cfg.impratio
         self.robot = robot_lib.Robot.from_model(self.mj_model)
         self.kinematics = robot_lib.Kinematics.from_model(self.mj_model)
         self.mjx_model = mjx.put_model(self.mj_model)

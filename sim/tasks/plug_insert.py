@@ -149,9 +149,8 @@ class PlugInsertConfig(base.TaskConfig):
     insert_depth: float = 0.010  # m (seated is 0.014)
     attempt_release: float = 0.01  # m above the top that ends a press attempt
     lean_observation: str = "initial"  # env_state's lean: "initial" (at reset) or "live" (a leak)
-    # MuJoCo's frictional-to-normal constraint impedance ratio (<option impratio>). At MuJoCo's
-    # default 1 the friction of a soft contact gives way under a sustained tangential load far
-    # below mu * F_n: pressed, the pads crept 10-15 mm forward on the plug's top at |F_t| / F_n =
+    # TaskConfig.impratio, raised here. At MuJoCo's default 1 the friction of a soft contact gives
+    # way under a sustained tangential load far below mu * F_n: pressed, the pads crept 10-15 mm forward on the plug's top at |F_t| / F_n =
     # 0.22-0.25 (mu = 1), came down on its edge and tipped it past upright_tol at the detent's peak.
     # "Settings larger than 1 cause friction forces to be 'harder' than normal forces, having the
     # general effect of preventing slip, without increasing the actual friction coefficient"
@@ -164,8 +163,6 @@ class PlugInsertConfig(base.TaskConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.impratio <= 0:
-            raise ValueError(f"PlugInsertConfig.impratio must be > 0, got {self.impratio}")
         if self.lean_observation not in ("live", "initial"):
             raise ValueError(f"PlugInsertConfig.lean_observation must be 'live' or 'initial', got "
                              f"{self.lean_observation!r}")
@@ -449,7 +446,6 @@ class PlugInsert(base.ContactTask):
 
     def build_model(self) -> mujoco.MjModel:
         m = super().build_model()
-        m.opt.impratio = self.config.impratio  # the pads' friction without soft-contact creep
         self._z_q = base.joint_qpos_adr(m, "plug_z")
         self._z_dof = base.joint_dof_adr(m, "plug_z")
         self._t_q = base.joint_qpos_adr(m, "plug_tilt")

@@ -163,3 +163,14 @@ def test_a_board_wipe_face_friction_sweep_reaches_the_eraser_contact(tmp_path):
         assert pairs and all(c.friction[0] == pytest.approx(mu) for c in pairs)
     with pytest.raises(SettingError, match="face_friction >= 0"):
         task_config("board_wipe", [("face_friction", "-0.1")])
+
+
+def test_impratio_is_a_setting_of_every_task(tmp_path):
+    """`--task-set impratio=10` (TaskConfig.impratio, MuJoCo's <option impratio>) reaches the
+    model of a task that keeps MuJoCo's default, both the host model and the MJX one the episodes
+    run on; a ratio that is not positive is refused by name."""
+    assert task_config("board_wipe", []).impratio == 1.0
+    task = TASKS["board_wipe"](task_config("board_wipe", [("impratio", "10")]))
+    assert task.mj_model.opt.impratio == task.mjx_model.opt.impratio == 10.0
+    with pytest.raises(SettingError, match="impratio must be > 0"):
+        task_config("board_wipe", [("impratio", "0")])
