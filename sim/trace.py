@@ -57,7 +57,8 @@ BASE = ("action", "qpos", "effort", "tcp", "force")
 DEMO_NAMES = {"action": "leader_qpos", "qpos": "follower_qpos", "effort": "follower_effort",
               "tcp": "tcp", "force": "force"}
 # task info fields worth tracing (sim.rollout's info: traces), per task
-INFO_KEYS = {"board_wipe": ("face_prev", "ink_work", "board_top")}
+INFO_KEYS = {"board_wipe": ("face_prev", "ink_work", "board_top"),
+             "bottle_press": ("max_compression",)}  # the running deepest compression
 LAG_JOINTS = (1, 2, 4)  # shoulder, elbow, wrist_angle
 DT = 0.02  # s per control step (50 Hz, every task's control rate)
 MAX_WORLDS = 64  # MJX batch on a CPU (bench/RESULTS.md)
@@ -102,15 +103,16 @@ def run_labels(runs: Sequence[tuple[str, int | None]]) -> list[str]:
 
 
 def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, seed: int = 0,
-            lead_offset: bool = False, progress=print, runtime_set: Sequence[str] = ()
-            ) -> dict[str, dict[str, np.ndarray]]:
+            lead_offset: bool = False, progress=print, runtime_set: Sequence[str] = (),
+            step: int | None = None) -> dict[str, dict[str, np.ndarray]]:
     """source -> {"traces": {name: (N, T, ...)}, "metrics": {name: (N,)}, "modes": (N,)} for the
     demo, the two replays and every run (named by its variant), all in the worlds of
     eval_keys(seed, episodes). `lead_offset`: also every follower-target run with the demos'
     mean lag (`demo_lag`) added to its commands ("<variant>+lag", LeadOffset), a counterfactual:
     the lead a follower target lacks. The policies run in `task`'s physics, whatever they were
     trained in (a counterfactual where the two differ); `runtime_set`: FIELD=VALUE settings of
-    every policy's runtime (sim.sweep.runtime_config), the +lag ones' too."""
+    every policy's runtime (sim.sweep.runtime_config), the +lag ones' too; `step`: the checkpoint
+    step of every run (default: each one's best validation, else its latest)."""
     task_name = task.name
     info = tuple(f"info:{k}" for k in INFO_KEYS.get(task_name, ()))
     names = BASE + info
@@ -133,7 +135,7 @@ def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, se
     if run_dirs:
         progress(f"{task_name}: {len(run_dirs)} policies closed loop ...")
         results = evaluate_runs(run_dirs, task=task, episodes=episodes, seed=seed, record=names,
-                                max_worlds=MAX_WORLDS, runtime_set=runtime_set)
+                                max_worlds=MAX_WORLDS, runtime_set=runtime_set, step=step)
         names_of = list(task.mode_names)
         labels = run_labels([(r.outcomes.variant, r.outcomes.train_seed) for r in results])
         for r, label in zip(results, labels, strict=True):
@@ -144,7 +146,7 @@ def collect(task: ContactTask, run_dirs: Sequence[str | Path], episodes: int, se
             offset = demo_lag(demo, getattr(task.config, "ink_force_floor", 1.0))
             programs = ProgramCache()
             for run, label in zip(run_dirs, labels, strict=True):
-                policy = load_policy(check_run(run)[0])
+                policy = load_policy(check_run(run, step=step)[0], step)
                 if policy.config.variant.target != "follower":
                     continue
                 variant = f"{label}+lag"
@@ -375,6 +377,8 @@ class Args:
     """FIELD=VALUE settings of every policy's runtime (actjax.config.RuntimeConfig, sim.sweep), e.g.
     temporal_ensemble=false n_action_steps=10 (chunk execution, a query every 10 steps) or
     ensemble_k=0.1; default: each run's own."""
+    step: int | None = None
+    """Checkpoint step of every run; default: each one's best validation, else its latest."""
     out: str = "runs/trace"
 
 
@@ -384,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     args = tyro.cli(Args, args=argv)
     console = Console()
-    tasks = {check_run(r)[1] for r in args.runs}
+    tasks = {check_run(r, step=args.step)[1] for r in args.runs}  # a missing step refused here
     if args.task is not None:
         tasks.add(args.task)
     if len(tasks) != 1:
@@ -396,7 +400,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if not 1 <= args.episodes * max(1, len(args.runs)) <= MAX_WORLDS:
         raise TraceError(f"--episodes × runs must be in [1, {MAX_WORLDS}] on a CPU")
     data = collect(task, args.runs, args.episodes, args.seed, lead_offset=args.lead_offset,
-                   progress=console.print, runtime_set=args.runtime_set)
+                   progress=console.print, runtime_set=args.runtime_set, step=args.step)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     modes = data["demo"]["modes"]

@@ -30,3 +30,17 @@ def test_two_seeds_of_one_variant_are_traced_under_their_own_names():
     # and each gets a colour of its own, none a named source's
     colors = trace.source_colors(["demo", "replay_follower", "act_tau seed 0", "act_tau seed 2"])
     assert len(set(colors.values())) == 4 and colors["demo"] == trace.COLORS["demo"]
+
+
+def test_a_checkpoint_step_the_run_lacks_is_refused_before_any_simulation(tmp_path):
+    """--step traces every run at that checkpoint (e.g. the last step, where success and the
+    validation minimum part); a step a run does not have is refused by name, with the steps it
+    has, before a demo is rolled out or anything compiles."""
+    from actjax.checkpoint import CheckpointError
+    from tests.sim.test_eval import _near_home_stats, _save_run, _tiny_config
+
+    cfg = _tiny_config()
+    run = _save_run(tmp_path, cfg, _near_home_stats(cfg), steps=(1, 2), best=1)
+    with pytest.raises(CheckpointError, match=r"no checkpoint of step 5 .* steps \[1, 2\]"):
+        trace.main(["--runs", str(run), "--step", "5", "--out", str(tmp_path / "trace")])
+    assert not (tmp_path / "trace").exists()
