@@ -1,4 +1,5 @@
-"""Per-source, per-hidden-mode numbers of a bottle_press trace (sim.trace's npz, which records info:max_compression for bottle_press):
+"""Per-source, per-hidden-mode numbers of a bottle_press trace (sim.trace's npz, which records
+info:max_compression for bottle_press):
 first contact, steps bearing, peak force, deepest compression, when the press stops deepening, TCP
 height, lift-off, retreat, and the command - follower lead along the press direction (vertical),
 which is the TCP of the command minus the TCP of the follower (forward kinematics, exact, not a
