@@ -27,13 +27,19 @@ u^T (J K^-1 J^T)^-1 J (command − q) per step: it counts the vertical lead too,
 stiffness couples into the stroke direction (K_xz ≈ −540 N/m: a command below the follower
 pushes forward); `push_over_friction_before` is its mean over μ F's before the stroke, and
 `push_per_speed_before_N_s_m` its mean over the mean speed there (a drag, if the motion were
-viscous).
+viscous). The same held-TCP map (J K^-1 J^T)^-1 J K^-1 of other joint torques: `push_gravity_before_N`
+(the gravity-holding torque; `push_net_gravity_before_N` = push less it), `push_effort_before_N`
+(the motor torque the effort reports: back-EMF included, gearbox friction not; and net of
+gravity), `frictionloss_band_before_N` (the along-stroke force the MJCF joint frictionloss can
+hold); `damping_*_along_N_s_m` the joints' viscous damping at the TCP. OUT_JSON's "fits": speed
+against each push over every cell (slope, intercept, r, 1 / slope).
 """
 import sim  # noqa: F401,I001  (sets XLA_FLAGS before jax initialises)
 import json
 import pathlib
 import sys
 
+import mujoco
 import numpy as np
 
 from sim.cue import tcp_jacobian
@@ -62,17 +68,31 @@ def source_row(task, d, src: str, u: np.ndarray) -> dict:
     speed = np.abs(np.diff(s, axis=1, prepend=s[:, :1])) / DT * 1e3  # mm/s
     dq = (tr["action"] - tr["qpos"])[..., :6]
     n, t = force.shape
-    kp_inv = np.diag(1.0 / np.asarray(cfg.servo.kp, np.float64)[:6])
-    lead, spring = np.zeros((n, t, 3)), np.zeros((n, t, 3))
+    kp = np.asarray(cfg.servo.kp, np.float64)[:6]
+    kp_inv = np.diag(1.0 / kp)
+    gravity = GravityTorque(task)
+    frictionloss = task.mj_model.dof_frictionloss[task.robot.arm_dof_adr]
+    lead = np.zeros((n, t, 3))
+    # TCP forces [N] (n, t, 3) of joint torques on a TCP held where it is: the servo deflection
+    # K (command - q), the gravity-holding torque, the motor torque the effort reports
+    spring, held_g, held_e = (np.zeros((n, t, 3)) for _ in range(3))
+    band = np.zeros((n, t))  # along-stroke force the MJCF joint frictionloss can hold [N]
     for i in range(n):
         for j in range(t):
             if bearing[i, j]:
                 jp = tcp_jacobian(task, tr["qpos"][i, j])
                 lead[i, j] = jp @ dq[i, j]
-                # the servos' static force on a TCP held where it is (K = (J K_q^-1 J^T)^-1)
-                spring[i, j] = np.linalg.solve(jp @ kp_inv @ jp.T, lead[i, j])
+                # (J K_q^-1 J^T)^-1 J K_q^-1: joint torque -> the servos' static force on a TCP held
+                # where it is (of K (command - q): (J K_q^-1 J^T)^-1 J (command - q), K = (J K_q^-1 J^T)^-1)
+                held = np.linalg.solve(jp @ kp_inv @ jp.T, jp @ kp_inv)
+                spring[i, j] = held @ (kp * dq[i, j])
+                held_g[i, j] = held @ gravity(tr["qpos"][i, j])[:6]
+                held_e[i, j] = held @ tr["effort"][i, j, :6]
+                band[i, j] = np.abs(u[i] @ held[:2]) @ frictionloss
     along = np.einsum("ntk,nk->nt", lead[..., :2], u) * 1e3  # mm
     push = np.einsum("ntk,nk->nt", spring[..., :2], u)  # N along the stroke, the vertical lead's part too
+    push_g = np.einsum("ntk,nk->nt", held_g[..., :2], u)  # the part of it that holds the arm up
+    push_e = np.einsum("ntk,nk->nt", held_e[..., :2], u)
     vertical = lead[..., 2] * 1e3
     f = _mean(force, bearing)
     q_med = np.median(tr["qpos"][bearing], 0) if bearing.any() else tr["qpos"][:, 0].mean(0)
@@ -97,9 +117,62 @@ def source_row(task, d, src: str, u: np.ndarray) -> dict:
             "push_over_friction_before": (None if not before.any() else
                                           float(push[before].mean() / (cfg.face_friction * force[before]).mean())),
             "speed_vs_lead_before": speed_by_lead(along[before], speed[before])}
+    row.update({"push_gravity_before_N": _mean(push_g, before),
+                "push_net_gravity_before_N": _mean(push - push_g, before),
+                "push_effort_before_N": _mean(push_e, before),
+                "push_effort_net_gravity_before_N": _mean(push_e - push_g, before),
+                "frictionloss_band_before_N": _mean(band, before),
+                **tcp_damping(task, jp, u3)})
     v = row["speed_before_mm_s"]
     row["push_per_speed_before_N_s_m"] = None if not v else row["push_before_N"] / (v * 1e-3)
     return row
+
+
+class GravityTorque:
+    """Joint torque (7,) that holds the arm at rest in pose q7 against gravity: qfrc_bias at zero
+    velocity, as ContactTask._gravity_torque computes it (one MjData kept for the many calls)."""
+
+    def __init__(self, task):
+        self.task, self.data = task, mujoco.MjData(task.mj_model)
+
+    def __call__(self, q7: np.ndarray) -> np.ndarray:
+        m, rb = self.task.mj_model, self.task.robot
+        self.data.qpos[:] = np.asarray(rb.full_qpos(m.qpos0, np.asarray(q7, np.float64)))
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(m, self.data)
+        return self.data.qfrc_bias[rb.dof_adr].copy()
+
+
+def tcp_damping(task, jp: np.ndarray, u3: np.ndarray) -> dict:
+    """Viscous drag along the stroke [N*s/m] at the TCP of the joints' MJCF damping and of the
+    servos' back-EMF term alone, the TCP's other directions held ((J D^-1 J^T)^-1 as for kp)."""
+    out = {}
+    for name, d in (("mjcf", task.mj_model.dof_damping[task.robot.arm_dof_adr]),
+                    ("back_emf", np.asarray(task.config.servo.back_emf_damping)[:6])):
+        out[f"damping_{name}_along_N_s_m"] = float(u3 @ np.linalg.inv(jp @ np.diag(1.0 / d) @ jp.T) @ u3)
+    return out
+
+
+PUSHES = ("push_before_N", "push_net_gravity_before_N", "push_effort_before_N",
+          "push_effort_net_gravity_before_N")
+
+
+def speed_fits(table: dict) -> dict:
+    """Per push estimate: least squares of speed before the stroke on it over every cell (label,
+    source) with bearing steps there, the replays of follower_{t+1} left out as in the figure;
+    drag = 1 / slope, and the median through-origin ratio push / speed."""
+    rows = [r for t in table.values() for src, r in t["sources"].items()
+            if r["push_before_N"] is not None and not src.startswith("replay_next")]
+    v = np.array([r["speed_before_mm_s"] for r in rows]) * 1e-3
+    out = {"cells": len(rows)}
+    for key in PUSHES:
+        x = np.array([r[key] for r in rows])
+        slope, icpt = np.polyfit(x, v, 1)
+        out[key] = {"slope_mm_s_per_N": float(slope * 1e3), "intercept_mm_s": float(icpt * 1e3),
+                    "r": float(np.corrcoef(x, v)[0, 1]), "drag_N_s_m": float(1.0 / slope),
+                    "push_at_zero_speed_N": float(-icpt / slope),
+                    "median_ratio_N_s_m": float(np.median(x / v))}
+    return out
 
 
 LEAD_BINS_MM = np.arange(0.0, 22.0, 2.0)  # 2 mm bins over the leads seen before the stroke (0-20)
@@ -133,7 +206,9 @@ def main(out_json: str, *specs: str) -> dict:
                         "runtime_set": meta["args"].get("runtime_set", []),
                         "sources": {src: source_row(task, d, src, u) for src in sources}}
         print(label, flush=True)
+    table["fits"] = speed_fits(table)
     pathlib.Path(out_json).write_text(json.dumps(table, indent=1))
+    table.pop("fits")
     plot(table, pathlib.Path(out_json).with_suffix(".png"))
     return table
 
