@@ -80,6 +80,11 @@ class TaskConfig:
     # "harder" than the normal force "without increasing the actual friction coefficient" (MuJoCo
     # XML reference, option/impratio). Each task's default says why (plug_insert: 10).
     impratio: float = 1.0
+    # Multiplies the follower arm's MJCF joint frictionloss (vx300s.xml: shoulder 2.0, elbow 1.15
+    # N*m, Menagerie's sysID values): a counterfactual knob, 0 = none. MuJoCo makes frictionloss a
+    # soft constraint that creeps like a stiff damper below a few mrad/s (solreffriction 0.02), on
+    # top of sim.servo's gearbox friction model (servo.friction_scale).
+    arm_frictionloss_scale: float = 1.0
     # The servo law (sim/servo.py PRESETS): the X-series motor model; servo=servo.preset("sysid_p")
     # (--task-set servo=sysid_p, sim.cue --servo sysid_p) is the sysID P law, for comparison
     servo: servo_lib.ServoLaw = servo_lib.MotorServoConfig()
@@ -105,6 +110,9 @@ class TaskConfig:
     def __post_init__(self):
         if self.impratio <= 0:
             raise ValueError(f"{type(self).__name__}.impratio must be > 0, got {self.impratio}")
+        if self.arm_frictionloss_scale < 0:
+            raise ValueError(f"{type(self).__name__}.arm_frictionloss_scale must be >= 0, got "
+                             f"{self.arm_frictionloss_scale}")
         if min(self.pose_noise_episode + self.pose_noise_step) < 0:
             raise ValueError(f"pose noise std must be >= 0, got pose_noise_episode="
                              f"{self.pose_noise_episode}, pose_noise_step={self.pose_noise_step}")
@@ -155,6 +163,7 @@ class ContactTask:
         self.mj_model.opt.ls_iterations = cfg.ls_iterations
         self.mj_model.opt.impratio = cfg.impratio
         self.robot = robot_lib.Robot.from_model(self.mj_model)
+        self.mj_model.dof_frictionloss[self.robot.dof_adr] *= cfg.arm_frictionloss_scale
         self.kinematics = robot_lib.Kinematics.from_model(self.mj_model)
         self.mjx_model = mjx.put_model(self.mj_model)
         self._start_gravity = self._gravity_torque(np.asarray(self.start_command(None)))

@@ -2,6 +2,7 @@
 study points sim.experiment makes of them (no MJX compiled: fast)."""
 
 import mujoco
+import numpy as np
 import pytest
 
 from actjax.config import get_config
@@ -174,3 +175,19 @@ def test_impratio_is_a_setting_of_every_task(tmp_path):
     assert task.mj_model.opt.impratio == task.mjx_model.opt.impratio == 10.0
     with pytest.raises(SettingError, match="impratio must be > 0"):
         task_config("board_wipe", [("impratio", "0")])
+
+
+def test_the_arms_joint_frictionloss_can_be_scaled_and_only_the_arms():
+    """`--task-set arm_frictionloss_scale=0` takes the MJCF frictionloss off the follower's joints
+    (the counterfactual of the board-wipe crawl diagnosis) in the model the episodes run on, and
+    leaves the scene's own jointed objects (plug_insert's plug) as they are."""
+    base_task = TASKS["plug_insert"](task_config("plug_insert", []))
+    task = TASKS["plug_insert"](task_config("plug_insert", [("arm_frictionloss_scale", "0")]))
+    arm = task.robot.dof_adr
+    assert base_task.mj_model.dof_frictionloss[arm].max() > 1.0  # the shoulder's 2 N*m
+    assert (task.mj_model.dof_frictionloss[arm] == 0).all()
+    assert (np.asarray(task.mjx_model.dof_frictionloss)[arm] == 0).all()
+    others = np.setdiff1d(np.arange(task.mj_model.nv), arm)
+    np.testing.assert_array_equal(task.mj_model.dof_frictionloss[others],
+                                  base_task.mj_model.dof_frictionloss[others])
+    assert task.mj_model.dof_frictionloss[others].max() > 0  # the plug's hinges keep theirs
