@@ -138,9 +138,10 @@ class ModelConfig:
     # fused kernel on a GPU for unmasked bf16 attention, XLA's elsewhere. Changes training: no
     # dropout on the attention weights (jax's fused call takes no dropout key); residual and FFN
     # dropout are unchanged, and inference (no dropout) is the same up to rounding. Off by default
-    # because of that change: the study's runs all trained with attention dropout. Trained both ways
-    # (Soft Bottle act_tau, 3 seeds, docs/results/fused-attention-2026-12-24/) it cost no success. On an H100 (paper config, batch 16; bench/RESULTS.md, 2026-12-24) it
-    # took fp32 from 238.5 to 245.3 samples/s, and with train.bf16_params (and two exact changes
+    # because of that change: the study's runs all trained with attention dropout. Trained both
+    # ways (Soft Bottle act_tau, 3 seeds, docs/results/fused-attention-2026-12-24/) it cost no
+    # success. On an H100 (paper config, batch 16; bench/RESULTS.md, 2026-12-24) it took fp32
+    # from 238.5 to 245.3 samples/s, and with train.bf16_params (and two exact changes
     # that alone gain nothing) the bf16 step from 370.5 to 492.0; on an H200 alone, without
     # bf16_params, bf16 from 415.6 to 544.4 (bf16_params alone: 413.7).
     fused_attention: bool = False

@@ -388,15 +388,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     args = tyro.cli(Args, args=argv)
     console = Console()
-    tasks = {check_run(r, step=args.step)[1] for r in args.runs}  # a missing step refused here
+    checked = {str(r): check_run(r, step=args.step) for r in args.runs}  # a missing step refused here
+    tasks = {task for _, task in checked.values()}
     if args.task is not None:
         tasks.add(args.task)
     if len(tasks) != 1:
         raise TraceError(f"give runs of one task or --task (got {sorted(tasks) or 'none'})")
     task_name = tasks.pop()
     task = build_task(task_name, args.task_set)
-    runtimes = {str(r): sim_sweep.runtime_config(read_config(check_run(r)[0]), args.runtime_set).runtime
-                for r in args.runs}  # refused here, before anything compiles
+    runtimes = {r: sim_sweep.runtime_config(read_config(run_dir, args.step), args.runtime_set).runtime
+                for r, (run_dir, _) in checked.items()}  # refused here, before anything compiles
     if not 1 <= args.episodes * max(1, len(args.runs)) <= MAX_WORLDS:
         raise TraceError(f"--episodes × runs must be in [1, {MAX_WORLDS}] on a CPU")
     data = collect(task, args.runs, args.episodes, args.seed, lead_offset=args.lead_offset,

@@ -150,8 +150,9 @@ class PlugInsertConfig(base.TaskConfig):
     attempt_release: float = 0.01  # m above the top that ends a press attempt
     lean_observation: str = "initial"  # env_state's lean: "initial" (at reset) or "live" (a leak)
     # TaskConfig.impratio, raised here. At MuJoCo's default 1 the friction of a soft contact gives
-    # way under a sustained tangential load far below mu * F_n: pressed, the pads crept 10-15 mm forward on the plug's top at |F_t| / F_n =
-    # 0.22-0.25 (mu = 1), came down on its edge and tipped it past upright_tol at the detent's peak.
+    # way under a sustained tangential load far below mu * F_n: pressed, the pads crept 10-15 mm
+    # forward on the plug's top at |F_t| / F_n = 0.22-0.25 (mu = 1), came down on its edge and
+    # tipped it past upright_tol at the detent's peak.
     # "Settings larger than 1 cause friction forces to be 'harder' than normal forces, having the
     # general effect of preventing slip, without increasing the actual friction coefficient"
     # (MuJoCo XML reference, option/impratio). 10 = MuJoCo Menagerie's ALOHA (aloha/aloha.xml:
