@@ -17,6 +17,8 @@
 #   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
 #                   (bench/train_variants.py: baseline, maxpool_vjp, s2d_conv1, sdpa, bf16_params,
 #                   strided_maxpool, fold_bn, rbg; join with + to combine) [~100 s + ~60 s a variant]
+#   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
+#                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]
 #   variants32:V[,V..] the same in float32 (bf16_params is bf16 only)
 #   lerobot:B[,B..] LeRobot's train step at these batches only, fp32/bf16 [~20 s a case]
 #   perf21          issue 21 in one call (≈ 8 min on an H100, ≈ 5 on an H200): LeRobot at batch 16,
@@ -57,7 +59,7 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
-[ $# -gt 0 ] || { sed -n 2,46p "$0"; exit 2; }
+[ $# -gt 0 ] || { sed -n 2,48p "$0"; exit 2; }
 parts=() study_args=() study_out=""
 while [ $# -gt 0 ]; do  # `study` takes every argument after it
   if [ "$1" = study ]; then shift; study_args=("$@"); parts+=(study); break; fi
@@ -65,8 +67,8 @@ while [ $# -gt 0 ]; do  # `study` takes every argument after it
 done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | perf21 | runs:* | study) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, runs:R, study ARGS)"; exit 2 ;;
+  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | perf21 | runs:* | attn | study) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, runs:R, attn, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -142,6 +144,8 @@ for part in "${parts[@]}"; do
       --batch-sizes 32 --dtypes float32 --runs $(echo "${part#runs:}" | tr , " ") \
       --out "$OUT/train_runs.jsonl" --append-results
     cp bench/RESULTS.md "$OUT/RESULTS_after_runs.md" ;;
+  attn)
+    step 150 attention_kernels.log python3 bench/attention_kernels.py --out "$OUT/attention_kernels.jsonl" ;;
   variants32:*)
     step 270 train_variants.log python3 bench/train_variants.py --batch 16 --dtype float32 \
       --variants $(echo "${part#variants32:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;

@@ -26,6 +26,9 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
                     in-step cast; gradients leave the step in bf16
   strided_maxpool   max-pool as 9 strided maxima (the CPU path); measured slower on the H200
   fold_bn           frozen BatchNorm folded into the conv kernel; measured slower on the H200
+  flash             attention through actjax.model.flash_attention's Pallas kernels (Triton):
+                    fused like cudnn's, with the attention-weight dropout kept (its own hash
+                    masks, so not bit-exact: the same keep probability, other draws)
   rbg               dropout bits from XLA's RngBitGenerator (`jax_default_prng_impl=rbg`)
                     instead of threefry
 Dropout on the CPU (the small sim configs: --config foam_stop_act_o_tau --batch 32 --dtype float32);
@@ -65,7 +68,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
-from actjax.model import dropout, resnet, transformer  # noqa: E402
+from actjax.model import dropout, flash_attention, resnet, transformer  # noqa: E402
 
 # Dense (no sparsity) peaks in TFLOP/s from NVIDIA's data sheets: bf16 tensor cores, TF32 tensor
 # cores (what XLA uses for float32 dots and convs on these cards by default) and float32 without
@@ -211,6 +214,21 @@ def rbg():
         jax.config.update("jax_default_prng_impl", saved)
 
 
+_xla_attend = transformer.MultiHeadAttention.attend
+
+
+def _flash_attend(self, q, k, v, mask, keys):
+    if jax.default_backend() != "gpu" or not flash_attention.supported(q.shape[-1]):
+        return _xla_attend(self, q, k, v, mask, keys)
+    rate = self.dropout_rate if keys is not None else 0.0
+    seed = flash_attention.seed_words(keys()) if rate > 0.0 else None
+    return flash_attention.attention(q, k, v, mask, rate=rate, seed=seed)
+
+
+def flash():
+    return mock.patch.object(transformer.MultiHeadAttention, "attend", _flash_attend)
+
+
 def _bernoulli_dropout(x, rate, keys):
     if keys is None or rate == 0.0:
         return x
@@ -250,6 +268,7 @@ VARIANTS = {
     "bf16_params": Variant(contextlib.nullcontext, True, dtypes=("bfloat16",), train={"bf16_params": True}),
     "strided_maxpool": Variant(strided_maxpool, True),
     "fold_bn": Variant(fold_bn, True),
+    "flash": Variant(flash, False),
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),

@@ -1,0 +1,302 @@
+"""Attention with dropout on the attention weights, fused into Pallas kernels (Triton on a GPU).
+
+Why: ACT (like DETR and torch's MultiheadAttention) drops 10 % of the attention weights in
+training. XLA's path writes the (B, H, Lq, Lk) logits, softmax, mask and their gradients to
+memory: over the paper config's 902 image tokens that is ≈ 100 M elements per layer and per
+pass. cuDNN's fused kernel (`jax.nn.dot_product_attention`) keeps them on chip but has no dropout
+that changes from step to step (jax's API takes no key; cuDNN's own takes a Python-int seed), so
+`ModelConfig.fused_attention` drops the weight dropout altogether. This module keeps it:
+FlashAttention-2's tiling (Dao 2023, arXiv:2307.08691, algorithms 1-2), with the weights'
+dropout applied inside the tiles as in FlashAttention (Dao et al. 2022, arXiv:2205.14135, §3.1,
+algorithm 2 lines 11-14 and the backward's lines 14-20): the softmax normaliser sums the
+undropped weights, the output sums the dropped ones, and the backward recomputes both from the
+saved log-sum-exp.
+
+The masks come from a counter-based hash of the element's index (b, h, i, j) keyed by two words
+of the call's PRNG key, so the forward and both backward kernels recompute the same mask
+without storing it. The hash is two keyed rounds of "lowbias32" (C. Wellons, "Hash function
+prospector", 2018: two multiply-xorshift steps, bias 0.17 on his avalanche measure): 16 integer
+operations per weight, where Threefry-2x32's 20 rounds cost ≈ 120 and would cost more than the
+attention's matmuls. The masks are therefore not `jax.random.bernoulli`'s: the same keep
+probability (to 2**-32) and independent across elements and steps, but not the same draws as
+`actjax.model.transformer.dropout`. `dropout_mask` is that hash in plain jax, for tests and
+references.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+BLOCK = 64  # query and key rows per tile; Triton tiles are powers of two, 902 tokens pad to 960
+_LOG2E = math.log2(math.e)  # the kernels use exp2: e^x = 2^(x log2 e)
+_MASKED = -0.7 * float(np.finfo(np.float32).max)  # finite, so a masked max still subtracts cleanly
+_M1, _M2 = np.uint32(0x7FEB352D), np.uint32(0x846CA68B)  # lowbias32's multipliers (Wellons 2018)
+
+
+def _lowbias32(x):
+    x = x ^ (x >> np.uint32(16))
+    x = x * _M1
+    x = x ^ (x >> np.uint32(15))
+    x = x * _M2
+    return x ^ (x >> np.uint32(16))
+
+
+def _keep(seed0, seed1, counter, threshold):
+    """True where the weight with flat index `counter` (uint32) is kept."""
+    return _lowbias32(_lowbias32(counter ^ seed0) ^ seed1) >= threshold
+
+
+def _threshold(rate: float) -> np.uint32:
+    """Hash values below this are dropped: P(drop) = rate to 2**-32."""
+    return np.uint32(min(round(rate * 2**32), 2**32 - 1))
+
+
+def seed_words(key: jax.Array) -> jax.Array:
+    """The two uint32 words that key one call's masks, from a typed or raw PRNG key."""
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
+def dropout_mask(seed: jax.Array, rate: float, b: int, h: int, lq: int, lk: int) -> jax.Array:
+    """The kernels' keep mask as a (b, h, lq, lk) bool array, for tests and references."""
+    counter = jnp.arange(b * h * lq * lk, dtype=jnp.uint32).reshape(b, h, lq, lk)
+    return _keep(seed[0], seed[1], counter, _threshold(rate))
+
+
+def _head_offset(n_heads: int, lq: int):
+    """Flat row index of row 0 of this program's (b, h): read at the kernel's top level, where
+    Pallas's interpreter can substitute program ids (not inside a loop body)."""
+    return ((pl.program_id(1) * n_heads + pl.program_id(2)) * lq).astype(jnp.uint32)
+
+
+def _row_counters(head_offset, lk: int, rows):
+    """Flat mask index of element (b, h, row, 0) for rows `rows` of the head at `head_offset`."""
+    return (head_offset + rows.astype(jnp.uint32)) * np.uint32(lk)
+
+
+def _scores(q, k, valid, scale):
+    """Logits in log2 units, masked keys at a large negative value."""
+    s = plgpu.dot(q, k.T) * (scale * _LOG2E)
+    return jnp.where(valid[None, :], s, _MASKED)
+
+
+def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
+                    scale, rate, n_heads, lq, lk):
+    i = pl.program_id(0)
+    bq, d = q_ref.shape
+    q = q_ref[...]
+    seed0, seed1 = seed_ref[0], seed_ref[1]
+    row0 = _row_counters(_head_offset(n_heads, lq), lk, i * bq + jnp.arange(bq))
+
+    def body(j, carry):
+        o, m, norm = carry
+        cols = pl.ds(j * BLOCK, BLOCK)
+        k, v = k_ref[cols, :], v_ref[cols, :]
+        s = _scores(q, k, valid_ref[cols] > 0, scale)
+        m_new = jnp.maximum(m, s.max(axis=-1))
+        correction = jnp.exp2(m - m_new)
+        p = jnp.exp2(s - m_new[:, None])
+        norm = norm * correction + p.sum(axis=-1)  # the normaliser sums the undropped weights
+        if rate > 0.0:
+            counter = row0[:, None] + (j * BLOCK + jnp.arange(BLOCK)).astype(jnp.uint32)[None, :]
+            p = jnp.where(_keep(seed0, seed1, counter, _threshold(rate)), p, 0.0)
+        o = o * correction[:, None] + plgpu.dot(p.astype(v.dtype), v)
+        return o, m_new, norm
+
+    init = (jnp.zeros((bq, d), jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
+            jnp.zeros((bq,), jnp.float32))
+    o, m, norm = jax.lax.fori_loop(0, k_ref.shape[0] // BLOCK, body, init)
+    o_ref[...] = (o * (1.0 / ((1.0 - rate) * norm))[:, None]).astype(o_ref.dtype)
+    lse_ref[...] = m + jnp.log2(norm)
+
+
+def _grad_terms(q, k, v, do, lse, delta, valid, keep, scale, rate):
+    """(dropped weights, d logits) of one tile, recomputed from the saved log-sum-exp."""
+    p = jnp.exp2(_scores(q, k, valid, scale) - lse[:, None])
+    dp = plgpu.dot(do, v.T)
+    if keep is not None:
+        p_dropped = jnp.where(keep, p * (1.0 / (1.0 - rate)), 0.0)
+        dp = jnp.where(keep, dp * (1.0 / (1.0 - rate)), 0.0)
+    else:
+        p_dropped = p
+    return p_dropped, p * (dp - delta[:, None]) * scale
+
+
+def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
+                 scale, rate, n_heads, lq, lk):
+    j = pl.program_id(0)
+    bk, d = k_ref.shape
+    k, v = k_ref[...], v_ref[...]
+    valid = valid_ref[...] > 0
+    seed0, seed1 = seed_ref[0], seed_ref[1]
+    col = (j * bk + jnp.arange(bk)).astype(jnp.uint32)
+    head = _head_offset(n_heads, lq)
+
+    def body(i, carry):
+        dk, dv = carry
+        rows = pl.ds(i * BLOCK, BLOCK)
+        q, do = q_ref[rows, :], do_ref[rows, :]
+        keep = None
+        if rate > 0.0:
+            counter = _row_counters(head, lk, i * BLOCK + jnp.arange(BLOCK))[:, None] + col[None, :]
+            keep = _keep(seed0, seed1, counter, _threshold(rate))
+        p_dropped, ds = _grad_terms(q, k, v, do, lse_ref[rows], delta_ref[rows], valid, keep, scale, rate)
+        dv = dv + plgpu.dot(p_dropped.astype(do.dtype).T, do)
+        dk = dk + plgpu.dot(ds.astype(q.dtype).T, q)
+        return dk, dv
+
+    zeros = jnp.zeros((bk, d), jnp.float32)
+    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // BLOCK, body, (zeros, zeros))
+    dk_ref[...] = dk.astype(dk_ref.dtype)
+    dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *,
+               scale, rate, n_heads, lq, lk):
+    i = pl.program_id(0)
+    bq, d = q_ref.shape
+    q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
+    seed0, seed1 = seed_ref[0], seed_ref[1]
+    row0 = _row_counters(_head_offset(n_heads, lq), lk, i * bq + jnp.arange(bq))
+
+    def body(j, dq):
+        cols = pl.ds(j * BLOCK, BLOCK)
+        k, v = k_ref[cols, :], v_ref[cols, :]
+        keep = None
+        if rate > 0.0:
+            counter = row0[:, None] + (j * BLOCK + jnp.arange(BLOCK)).astype(jnp.uint32)[None, :]
+            keep = _keep(seed0, seed1, counter, _threshold(rate))
+        _, ds = _grad_terms(q, k, v, do, lse, delta, valid_ref[cols] > 0, keep, scale, rate)
+        return dq + plgpu.dot(ds.astype(k.dtype), k)
+
+    dq = jax.lax.fori_loop(0, k_ref.shape[0] // BLOCK, body, jnp.zeros((bq, d), jnp.float32))
+    dq_ref[...] = dq.astype(dq_ref.dtype)
+
+
+def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name, **static):
+    return pl.pallas_call(
+        functools.partial(kernel, **static), grid=grid, in_specs=in_specs, out_specs=out_specs,
+        out_shape=out_shape, interpret=interpret, name=name,
+        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=2),
+    )
+
+
+def _seq_spec(rows: int | None, n: int, d: int):
+    """(B, L, H, d) arrays: a block of `rows` (all `n` if None) for program (blk, b, h)."""
+    if rows is None:
+        return pl.BlockSpec((None, n, None, d), lambda blk, b, h: (b, 0, h, 0))
+    return pl.BlockSpec((None, rows, None, d), lambda blk, b, h: (b, blk, h, 0))
+
+
+def _row_spec(rows: int | None, n: int):
+    """(B, H, L) per-row statistics (log-sum-exp, delta)."""
+    if rows is None:
+        return pl.BlockSpec((None, None, n), lambda blk, b, h: (b, h, 0))
+    return pl.BlockSpec((None, None, rows), lambda blk, b, h: (b, h, blk))
+
+
+def _valid_spec(rows: int | None, n: int):
+    if rows is None:
+        return pl.BlockSpec((None, n), lambda blk, b, h: (b, 0))
+    return pl.BlockSpec((None, rows), lambda blk, b, h: (b, blk))
+
+
+_SEED_SPEC = pl.BlockSpec((2,), lambda blk, b, h: (0,))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8, 9))
+def _attention(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
+    return _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret)[0]
+
+
+def _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
+    b, lq_pad, h, d = q.shape
+    lk_pad = k.shape[1]
+    static = dict(scale=scale, rate=rate, n_heads=h, lq=lq, lk=lk)
+    o, lse = _call(
+        _forward_kernel, (lq_pad // BLOCK, b, h),
+        [_SEED_SPEC, _seq_spec(BLOCK, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
+         _valid_spec(None, lk_pad)],
+        [_seq_spec(BLOCK, lq_pad, d), _row_spec(BLOCK, lq_pad)],
+        [jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, lq_pad), jnp.float32)],
+        interpret, "act_attention_forward", **static,
+    )(seed, q, k, v, valid)
+    return o, lse
+
+
+def _attention_fwd(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
+    o, lse = _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret)
+    return o, (q, k, v, valid, seed, o, lse)
+
+
+def _attention_bwd(scale, rate, lq, lk, interpret, residuals, do):
+    q, k, v, valid, seed, o, lse = residuals
+    b, lq_pad, h, d = q.shape
+    lk_pad = k.shape[1]
+    # rowsum(dO * O) = sum_j P_ij dP_ij also with dropout (FlashAttention-2 §3.1.2 / Dao 2022 eq. 4)
+    delta = jnp.einsum("blhd,blhd->bhl", do.astype(jnp.float32), o.astype(jnp.float32))
+    do = do.astype(q.dtype)
+    static = dict(scale=scale, rate=rate, n_heads=h, lq=lq, lk=lk)
+    dk, dv = _call(
+        _dkdv_kernel, (lk_pad // BLOCK, b, h),
+        [_SEED_SPEC, _seq_spec(None, lq_pad, d), _seq_spec(BLOCK, lk_pad, d), _seq_spec(BLOCK, lk_pad, d),
+         _valid_spec(BLOCK, lk_pad), _seq_spec(None, lq_pad, d), _row_spec(None, lq_pad), _row_spec(None, lq_pad)],
+        [_seq_spec(BLOCK, lk_pad, d), _seq_spec(BLOCK, lk_pad, d)],
+        [jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
+        interpret, "act_attention_dkdv", **static,
+    )(seed, q, k, v, valid, do, lse, delta)
+    dq = _call(
+        _dq_kernel, (lq_pad // BLOCK, b, h),
+        [_SEED_SPEC, _seq_spec(BLOCK, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
+         _valid_spec(None, lk_pad), _seq_spec(BLOCK, lq_pad, d), _row_spec(BLOCK, lq_pad), _row_spec(BLOCK, lq_pad)],
+        _seq_spec(BLOCK, lq_pad, d),
+        jax.ShapeDtypeStruct(q.shape, q.dtype),
+        interpret, "act_attention_dq", **static,
+    )(seed, q, k, v, valid, do, lse, delta)
+    return dq, dk, dv, None, None
+
+
+_attention.defvjp(_attention_fwd, _attention_bwd)
+
+
+def supported(head_dim: int) -> bool:
+    """Whether the kernels take this head size: Triton tiles want a power of two, ≥ 16 for its dots."""
+    return head_dim >= 16 and head_dim & (head_dim - 1) == 0
+
+
+def attention(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | None = None,
+              interpret: bool | None = None) -> jax.Array:
+    """softmax(q k^T / sqrt(d)) v per head with dropout `rate` on the weights, one fused pass.
+
+    q (B, Lq, H, d), k / v (B, Lk, H, d) in one dtype; key_mask (B, Lk) True = attend; seed the
+    uint32[2] of `seed_words` (needed when rate > 0). Returns (B, Lq, H, d) in q's dtype.
+    `interpret` runs the kernels in Pallas's interpreter (slow, any backend: tests); None = only
+    where the default backend is not a GPU.
+    """
+    b, lq, h, d = q.shape
+    lk = k.shape[1]
+    if not supported(d):
+        raise ValueError(f"flash attention needs a power-of-two head size >= 16, got {d}")
+    if rate > 0.0 and seed is None:
+        raise ValueError("flash attention with dropout needs the call's seed words (seed_words(key))")
+    seed = jnp.zeros((2,), jnp.uint32) if seed is None else seed.astype(jnp.uint32)
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    lq_pad, lk_pad = -(-lq // BLOCK) * BLOCK, -(-lk // BLOCK) * BLOCK
+    valid = jnp.arange(lk_pad) < lk
+    valid = jnp.broadcast_to(valid, (b, lk_pad))
+    if key_mask is not None:
+        valid = valid & jnp.pad(key_mask.astype(bool), ((0, 0), (0, lk_pad - lk)))
+
+    def pad(x, n):
+        return jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
+
+    out = _attention(pad(q, lq_pad), pad(k, lk_pad), pad(v, lk_pad), valid.astype(jnp.int32), seed,
+                     1.0 / math.sqrt(d), float(rate), lq, lk, interpret)
+    return out[:, :lq]
