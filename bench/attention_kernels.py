@@ -13,14 +13,13 @@ Shapes (batch 16, 8 heads of 64): encoder self-attention over 902 tokens (3 came
 features + latent + state), decoder cross-attention (100 queries on 902), decoder
 self-attention (100), CVAE encoder self-attention (102 tokens, padded actions masked).
 Each pallas row also checks the kernels against XLA computing the same masked, dropped softmax in
-float32 (`err`: max |difference| of output and gradients over max |reference|).
+float32 (`err`: the largest over dq, dk, dv of max |difference| / max |reference|).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 import types
@@ -69,15 +68,9 @@ def implementations(dtype):
 
 def reference(q, k, v, mask, key):
     """The pallas kernels' function in float32 XLA: same hash masks, softmax over unmasked keys."""
-    b, lq, h, d = q.shape
     q, k, v = (x.astype(jnp.float32) for x in (q, k, v))
-    s = jnp.einsum("bqhd,bkhd->bhqk", q, k, precision="highest") / math.sqrt(d)
-    if mask is not None:
-        s = jnp.where(mask[:, None, None, :], s, -jnp.inf)
-    p = jax.nn.softmax(s, axis=-1)
-    keep = fa.dropout_mask(fa.seed_words(key), RATE, b, h, lq, k.shape[1])
-    p = jnp.where(keep, p / (1 - RATE), 0.0)
-    return jnp.einsum("bhqk,bkhd->bqhd", p, v, precision="highest")
+    with jax.default_matmul_precision("highest"):
+        return fa.reference(q, k, v, mask, rate=RATE, seed=fa.seed_words(key))
 
 
 def loss_and_grads(f):
@@ -97,7 +90,8 @@ def time_call(fn, args, steps: int) -> float:
 
 
 def relative_error(got, want) -> float:
-    got, want = jax.tree.leaves(got), jax.tree.leaves(want)
+    """Of the gradients (the loss, a sum of terms of both signs, can be near 0)."""
+    got, want = jax.tree.leaves(got[1]), jax.tree.leaves(want[1])
     return max(float(jnp.abs(g.astype(jnp.float32) - r).max() / jnp.abs(r).max()) for g, r in zip(got, want, strict=True))
 
 

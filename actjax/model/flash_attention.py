@@ -69,6 +69,20 @@ def dropout_mask(seed: jax.Array, rate: float, b: int, h: int, lq: int, lk: int)
     return _keep(seed[0], seed[1], counter, _threshold(rate))
 
 
+def reference(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | None = None) -> jax.Array:
+    """What the kernels compute, in XLA ops: the same masks, softmax over the unmasked keys, both
+    products in q's dtype with float32 accumulation (MultiHeadAttention.attend's precision)."""
+    b, lq, h, d = q.shape
+    s = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / math.sqrt(d)
+    if key_mask is not None:
+        s = jnp.where(key_mask[:, None, None, :], s, -jnp.inf)
+    p = jax.nn.softmax(s, axis=-1)
+    if rate > 0.0:
+        p = jnp.where(dropout_mask(seed, rate, b, h, lq, k.shape[1]), p / (1.0 - rate), 0.0)
+    out = jnp.einsum("bhqk,bkhd->bqhd", p.astype(q.dtype), v, preferred_element_type=jnp.float32)
+    return out.astype(q.dtype)
+
+
 def _head_offset(n_heads: int, lq: int):
     """Flat row index of row 0 of this program's (b, h): read at the kernel's top level, where
     Pallas's interpreter can substitute program ids (not inside a loop body)."""
