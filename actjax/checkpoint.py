@@ -269,7 +269,7 @@ def describe_mismatch(saved: Config, wanted: Config) -> list[str]:
         diffs.append(f"variant: checkpoint {saved.variant.value!r} vs config {wanted.variant.value!r}")
     sm, wm = json.loads(saved.to_json())["model"], json.loads(wanted.to_json())["model"]
     # Settings that don't change parameter shapes or meaning.
-    for key in ("dropout", "compute_dtype", "backbone_weights", "fused_attention"):
+    for key in ("dropout", "compute_dtype", "backbone_weights", "attention"):
         sm.pop(key), wm.pop(key)
     for key in sm:
         if sm[key] != wm.get(key):

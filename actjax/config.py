@@ -91,6 +91,7 @@ class Variant(enum.Enum):
 # The compute dtype a trained policy runs in (actjax.policy.Policy, hw.deploy, actjax.serve):
 # "config" the checkpoint's, "auto" this host's faster one (actjax.model.precision.inference_dtype).
 InferenceDtype = Literal["config", "auto", "float32", "bfloat16"]
+AttentionKernel = Literal["xla", "flash", "cudnn"]  # ModelConfig.attention
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,17 +135,25 @@ class ModelConfig:
     # Matmul/conv dtype; params stay float32 (unless train.bf16_params) and the loss is computed
     # in float32.
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    # Attention through jax.nn.dot_product_attention (MultiHeadAttention.attend_fused): cuDNN's
-    # fused kernel on a GPU for unmasked bf16 attention, XLA's elsewhere. Changes training: no
-    # dropout on the attention weights (jax's fused call takes no dropout key); residual and FFN
-    # dropout are unchanged, and inference (no dropout) is the same up to rounding. Off by default
-    # because of that change: the study's runs all trained with attention dropout. Trained both
-    # ways (Soft Bottle act_tau, 3 seeds, docs/results/fused-attention-2026-12-24/) it cost no
-    # success. On an H100 (paper config, batch 16; bench/RESULTS.md, 2026-12-24) it took fp32
-    # from 238.5 to 245.3 samples/s, and with train.bf16_params (and two exact changes
-    # that alone gain nothing) the bf16 step from 370.5 to 492.0; on an H200 alone, without
-    # bf16_params, bf16 from 415.6 to 544.4 (bf16_params alone: 413.7).
-    fused_attention: bool = False
+    # How attention is computed (MultiHeadAttention). "xla": XLA's einsums and softmax, dropout
+    # on the attention weights from jax.random (every run of the study). "flash": one fused pass
+    # with the weight dropout kept (actjax.model.flash_attention: Pallas kernels on a GPU, the same
+    # function in XLA ops elsewhere); its masks are a hash, not jax.random's draws, so a run is
+    # the same model and dropout rate but not the "xla" run's numbers. "cudnn":
+    # jax.nn.dot_product_attention, cuDNN's fused kernel on a GPU for unmasked bf16 attention,
+    # with NO dropout on the attention weights (jax's fused call takes no key); residual and FFN
+    # dropout are unchanged. Trained both ways (Soft Bottle act_tau, 3 seeds,
+    # docs/results/fused-attention-2026-12-24/), "cudnn" cost no success. Inference (no dropout)
+    # is the same up to rounding with each. Speeds: bench/RESULTS.md.
+    attention: AttentionKernel = "xla"
+
+    @staticmethod
+    def migrate_json(fields: dict) -> dict:
+        """Configs saved before `attention` had `fused_attention: bool` ("cudnn" when true)."""
+        if "fused_attention" in fields:
+            fields = dict(fields)
+            fields.setdefault("attention", "cudnn" if fields.pop("fused_attention") else "xla")
+        return fields
 
     def __post_init__(self):
         _check_positive(
@@ -177,6 +186,7 @@ class ModelConfig:
         _check_choice(self, "decoder_output", ("last", "first"))
         _check_choice(self, "backbone_norm", ("frozen_bn", "group_norm"))
         _check_choice(self, "compute_dtype", ("float32", "bfloat16"))
+        _check_choice(self, "attention", typing.get_args(AttentionKernel))
 
     # Derived sizes -----------------------------------------------------------------------------
     @property
@@ -372,7 +382,7 @@ class TrainConfig:
     # kernels, so a float32 inference of such a run uses the rounded kernels). Off by default:
     # timed on its own on an H200 (bench/RESULTS.md, 2026-12-24) it gains nothing (415.6 ->
     # 413.7 samples/s, paper config, batch 16); the H100's 370.5 -> 492.0 with
-    # model.fused_attention came from the fused attention.
+    # model.attention "cudnn" came from the fused attention.
     bf16_params: bool = False
 
     def __post_init__(self):
@@ -476,6 +486,8 @@ def _from_jsonable(tp, value, where: str):
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ValueError(f"{where}: expected an object, got {value!r}")
+        if hasattr(tp, "migrate_json"):  # fields renamed since a config was saved
+            value = tp.migrate_json(value)
         hints = typing.get_type_hints(tp)
         names = {f.name for f in dataclasses.fields(tp)}
         unknown = set(value) - names

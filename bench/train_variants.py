@@ -15,7 +15,7 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
   s2d_conv1         conv1 (7x7, stride 2, 3 channels) as a 4x4 stride-1 conv on the 2x2
                     space-to-depth image (12 channels, resnet.conv1_space_to_depth): the same
                     sums, a tensor-core friendlier shape
-  sdpa              the config option model.fused_attention: attention through
+  sdpa              the config option model.attention "cudnn": attention through
                     jax.nn.dot_product_attention, cuDNN's fused kernel where it applies (bf16,
                     unmasked), XLA's otherwise (MultiHeadAttention.attend_fused). NOT exact in
                     training: no dropout on the attention weights (the fused call takes no
@@ -26,9 +26,9 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
                     in-step cast; gradients leave the step in bf16
   strided_maxpool   max-pool as 9 strided maxima (the CPU path); measured slower on the H200
   fold_bn           frozen BatchNorm folded into the conv kernel; measured slower on the H200
-  flash             attention through actjax.model.flash_attention's Pallas kernels (Triton):
-                    fused like cudnn's, with the attention-weight dropout kept (its own hash
-                    masks, so not bit-exact: the same keep probability, other draws)
+  flash             the config option model.attention "flash": actjax.model.flash_attention's
+                    Pallas kernels (Triton), fused like sdpa's, with the attention-weight dropout
+                    kept (hash masks: the same keep probability, not the default's draws)
   rbg               dropout bits from XLA's RngBitGenerator (`jax_default_prng_impl=rbg`)
                     instead of threefry
 Dropout on the CPU (the small sim configs: --config foam_stop_act_o_tau --batch 32 --dtype float32);
@@ -68,7 +68,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
-from actjax.model import dropout, flash_attention, resnet, transformer  # noqa: E402
+from actjax.model import dropout, resnet, transformer  # noqa: E402
 
 # Dense (no sparsity) peaks in TFLOP/s from NVIDIA's data sheets: bf16 tensor cores, TF32 tensor
 # cores (what XLA uses for float32 dots and convs on these cards by default) and float32 without
@@ -214,21 +214,6 @@ def rbg():
         jax.config.update("jax_default_prng_impl", saved)
 
 
-_xla_attend = transformer.MultiHeadAttention.attend
-
-
-def _flash_attend(self, q, k, v, mask, keys):
-    if jax.default_backend() != "gpu" or not flash_attention.supported(q.shape[-1]):
-        return _xla_attend(self, q, k, v, mask, keys)
-    rate = self.dropout_rate if keys is not None else 0.0
-    seed = flash_attention.seed_words(keys()) if rate > 0.0 else None
-    return flash_attention.attention(q, k, v, mask, rate=rate, seed=seed)
-
-
-def flash():
-    return mock.patch.object(transformer.MultiHeadAttention, "attend", _flash_attend)
-
-
 def _bernoulli_dropout(x, rate, keys):
     if keys is None or rate == 0.0:
         return x
@@ -264,11 +249,11 @@ VARIANTS = {
     "baseline": Variant(contextlib.nullcontext, True),
     "maxpool_vjp": Variant(maxpool_vjp, True),
     "s2d_conv1": Variant(s2d_conv1, True),
-    "sdpa": Variant(contextlib.nullcontext, False, model={"fused_attention": True}),
+    "sdpa": Variant(contextlib.nullcontext, False, model={"attention": "cudnn"}),
     "bf16_params": Variant(contextlib.nullcontext, True, dtypes=("bfloat16",), train={"bf16_params": True}),
     "strided_maxpool": Variant(strided_maxpool, True),
     "fold_bn": Variant(fold_bn, True),
-    "flash": Variant(flash, False),
+    "flash": Variant(contextlib.nullcontext, False, model={"attention": "flash"}),
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),

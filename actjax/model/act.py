@@ -72,7 +72,7 @@ class ACT(nnx.Module):
         d = c.hidden_dim
         dtype = jnp.bfloat16 if c.compute_dtype == "bfloat16" else jnp.float32
         enc_args = (d, c.ff_dim, c.n_heads, c.dropout, c.pre_norm, dtype)
-        enc_kwargs = dict(rngs=rngs, fused_attention=c.fused_attention)
+        enc_kwargs = dict(rngs=rngs, attention=c.attention)
 
         # Vision: one ResNet18 shared by all cameras, then a 1x1 projection to the hidden width.
         if c.camera_names:

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from actjax.model import init
+from actjax.config import AttentionKernel
+from actjax.model import flash_attention, init
 from actjax.model.dropout import dropout_keep, fold_in
 from actjax.model.precision import dot_output_dtype
 
@@ -59,15 +60,16 @@ def layer_norm(dim: int, rngs: nnx.Rngs):
 
 class MultiHeadAttention(nnx.Module):
     def __init__(self, dim: int, n_heads: int, dropout_rate: float, dtype, rngs: nnx.Rngs, *,
-                 fused: bool = False):
-        """`fused`: attention through `attend_fused` (ModelConfig.fused_attention), else `attend`."""
+                 kernel: AttentionKernel = "xla"):
+        """`kernel` (ModelConfig.attention): "xla" `attend`, "flash" `attend_flash`, "cudnn"
+        `attend_fused`."""
         self.q_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
         self.k_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
         self.v_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
         self.out_proj = linear(dim, dim, dtype, rngs, xavier=True, zero_bias=True)
         self.n_heads = n_heads
         self.dropout_rate = dropout_rate
-        self.fused = fused
+        self.kernel = kernel
 
     def __call__(self, q, k, v, mask=None, keys: Keys | None = None):
         """q (B, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend."""
@@ -81,7 +83,7 @@ class MultiHeadAttention(nnx.Module):
         # return f32 on CPU (see actjax.model.precision)
         cd = self.q_proj.dtype or jnp.float32
         q, k, v = (heads(p(x)).astype(cd) for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
-        attend = self.attend_fused if self.fused else self.attend
+        attend = {"xla": self.attend, "flash": self.attend_flash, "cudnn": self.attend_fused}[self.kernel]
         return self.out_proj(attend(q, k, v, mask, keys).reshape(b, lq, d))
 
     def attend(self, q, k, v, mask, keys: Keys | None):
@@ -94,6 +96,19 @@ class MultiHeadAttention(nnx.Module):
         probs = jax.nn.softmax(logits, axis=-1)
         probs = dropout(probs, self.dropout_rate, keys).astype(cd)
         return jnp.einsum("bhqk,bkhd->bqhd", probs, v, preferred_element_type=dot_output_dtype(cd))
+
+    def attend_flash(self, q, k, v, mask, keys: Keys | None):
+        """`attend` as one fused pass, dropout on the weights kept: actjax.model.flash_attention's
+        Pallas kernels on a GPU (power-of-two head sizes >= 16), elsewhere the same function (the
+        same hash masks) in XLA ops, so a config trains the same on every backend. Its masks
+        are the kernels' hash, not `dropout`'s draws: the same keep probability, other masks."""
+        rate = self.dropout_rate if keys is not None else 0.0
+        seed = flash_attention.seed_words(keys()) if rate > 0.0 else None
+        if jax.default_backend() == "gpu" and flash_attention.supported(q.shape[-1]):
+            out = flash_attention.attention(q, k, v, mask, rate=rate, seed=seed)
+        else:
+            out = flash_attention.reference(q, k, v, mask, rate=rate, seed=seed)
+        return out.astype(dot_output_dtype(q.dtype) or q.dtype)
 
     def attend_fused(self, q, k, v, mask, keys: Keys | None):
         """`attend` through `jax.nn.dot_product_attention`: cuDNN's fused kernel on a GPU for
@@ -122,8 +137,8 @@ def _with_pos(x, pos):
 
 class EncoderLayer(nnx.Module):
     def __init__(self, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs, *,
-                 fused_attention: bool = False):
-        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, fused=fused_attention)
+                 attention: AttentionKernel = "xla"):
+        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, kernel=attention)
         self.linear1 = linear(dim, ff_dim, dtype, rngs, xavier=True)
         self.linear2 = linear(ff_dim, dim, dtype, rngs, xavier=True)
         self.norm1 = layer_norm(dim, rngs)
@@ -151,9 +166,9 @@ class EncoderLayer(nnx.Module):
 
 class DecoderLayer(nnx.Module):
     def __init__(self, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs, *,
-                 fused_attention: bool = False):
-        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, fused=fused_attention)
-        self.multihead_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, fused=fused_attention)
+                 attention: AttentionKernel = "xla"):
+        self.self_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, kernel=attention)
+        self.multihead_attn = MultiHeadAttention(dim, n_heads, dropout_rate, dtype, rngs, kernel=attention)
         self.linear1 = linear(dim, ff_dim, dtype, rngs, xavier=True)
         self.linear2 = linear(ff_dim, dim, dtype, rngs, xavier=True)
         self.norm1 = layer_norm(dim, rngs)
@@ -191,9 +206,9 @@ class Encoder(nnx.Module):
     """Stack of encoder layers; a final LayerNorm only with pre-norm (as DETR / LeRobot)."""
 
     def __init__(self, n_layers, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs, *,
-                 fused_attention: bool = False):
+                 attention: AttentionKernel = "xla"):
         self.layers = nnx.List(
-            [EncoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs, fused_attention=fused_attention)
+            [EncoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs, attention=attention)
              for _ in range(n_layers)]
         )
         self.norm = layer_norm(dim, rngs) if pre_norm else None
@@ -213,9 +228,9 @@ class Decoder(nnx.Module):
     """
 
     def __init__(self, n_layers, dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs: nnx.Rngs, *,
-                 fused_attention: bool = False):
+                 attention: AttentionKernel = "xla"):
         self.layers = nnx.List(
-            [DecoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs, fused_attention=fused_attention)
+            [DecoderLayer(dim, ff_dim, n_heads, dropout_rate, pre_norm, dtype, rngs, attention=attention)
              for _ in range(n_layers)]
         )
         self.norm = layer_norm(dim, rngs)

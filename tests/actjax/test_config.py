@@ -92,6 +92,18 @@ def test_from_json_rejects_unknown_fields_and_bad_values():
         Config.from_json(json.dumps(data))
 
 
+def test_configs_saved_before_model_attention_still_load():
+    """Checkpoints of 2026-12-24 saved `model.fused_attention: bool`; it became model.attention."""
+    data = json.loads(get_config("debug").to_json())
+    del data["model"]["attention"]
+    for fused, kernel in ((True, "cudnn"), (False, "xla")):
+        data["model"]["fused_attention"] = fused
+        assert Config.from_json(json.dumps(data)).model.attention == kernel
+    data["model"]["attention"] = "flash"
+    with pytest.raises(ValueError, match="attention"):
+        Config.from_json(json.dumps({**data, "model": {**data["model"], "attention": "fused"}}))
+
+
 def test_unknown_config_suggests_close_match():
     with pytest.raises(KeyError, match="aloha_solo_act_o_tau"):
         get_config("aloha_solo_act_o_tua")

@@ -16,6 +16,7 @@ from actjax.model import (
     abstract_model,
     act_loss,
     count_params,
+    flash_attention,
     precision,
     resnet,
     transformer,
@@ -324,7 +325,7 @@ def _attend_without_weight_dropout(self, q, k, v, mask, keys):
 
 
 def test_fused_attention_option_drops_only_the_attention_weight_dropout(build, tiny):
-    """model.fused_attention reaches every attention layer (CVAE encoder masked, encoder and
+    """model.attention "cudnn" reaches every attention layer (CVAE encoder masked, encoder and
     decoder unmasked). With dropout 0 the forward, training and inference, is the exact path's;
     with dropout it is the exact path without dropout on the attention weights, the residual and
     FFN masks unchanged. Tolerance 1e-5: float32 on both paths, summed in other orders (the
@@ -334,7 +335,7 @@ def test_fused_attention_option_drops_only_the_attention_weight_dropout(build, t
     key = jax.random.key(3)
     for rate in (0.0, 0.1):
         exact = build(tiny(dropout=rate).model)
-        fused = build(tiny(dropout=rate, fused_attention=True).model)
+        fused = build(tiny(dropout=rate, attention="cudnn").model)
         got_train = fused.forward(exact.state, obs, action, is_pad, key, True)
         with mock.patch.object(transformer.MultiHeadAttention, "attend", _attend_without_weight_dropout):
             want_train = jax.jit(lambda state, graphdef=exact.graphdef: nnx.merge(graphdef, state)(
@@ -345,6 +346,32 @@ def test_fused_attention_option_drops_only_the_attention_weight_dropout(build, t
         # with dropout > 0 the exact path's attention-weight dropout changes the chunk
         assert np.allclose(got_train[0], exact_train[0], atol=1e-5) == (rate == 0.0)
         np.testing.assert_allclose(fused.forward(exact.state, obs)[0], exact.forward(exact.state, obs)[0],
+                                   rtol=1e-5, atol=1e-5)
+
+
+def test_flash_attention_option_keeps_the_weight_dropout_in_every_layer(build, tiny):
+    """model.attention "flash" runs every attention layer (CVAE encoder masked, encoder, decoder
+    self and cross) through flash_attention, with the weight dropout on in training only. Off
+    the GPU that is flash_attention.reference, the kernels' function in XLA ops (the kernels
+    themselves: tests/actjax/test_flash_attention.py). Without dropout, and in inference, it
+    is the default path's attention to rounding (float32, sums in other orders)."""
+    obs = tiny().model.fake_obs(2)
+    action, is_pad = tiny().model.fake_action(2)
+    key = jax.random.key(3)
+    m = tiny().model
+    n_layers = m.n_vae_encoder_layers + m.n_encoder_layers + 2 * m.n_decoder_layers
+    for rate in (0.0, 0.1):
+        exact = build(tiny(dropout=rate).model)
+        flash = build(tiny(dropout=rate, attention="flash").model)
+        with mock.patch.object(flash_attention, "reference", wraps=flash_attention.reference) as spy:
+            got_train = jax.jit(lambda state, graphdef=flash.graphdef: nnx.merge(graphdef, state)(
+                obs, action, is_pad, key=key, train=True))(exact.state)  # traced under the spy
+        assert spy.call_count == n_layers
+        assert all(c.kwargs["rate"] == rate for c in spy.call_args_list)
+        exact_train = exact.forward(exact.state, obs, action, is_pad, key, True)
+        # with dropout > 0 the hash masks differ from jax.random's, so the chunk does too
+        assert np.allclose(got_train[0], exact_train[0], atol=1e-5) == (rate == 0.0)
+        np.testing.assert_allclose(flash.forward(exact.state, obs)[0], exact.forward(exact.state, obs)[0],
                                    rtol=1e-5, atol=1e-5)
 
 

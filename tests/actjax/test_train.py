@@ -377,9 +377,9 @@ def test_bf16_params_without_bf16_compute_are_refused(dataset, tmp_path, capsys)
     assert exit_.value.code == 2 and len(err.splitlines()) == 1, err
     assert err.startswith("error: ") and "--model.compute-dtype bfloat16" in err
     cfg, _ = parse_args(["--config", "debug", "--train.bf16-params", "--model.compute-dtype", "bfloat16",
-                         "--model.fused-attention"])
-    assert cfg.train.bf16_params and cfg.model.fused_attention
-    assert not (get_config("debug").train.bf16_params or get_config("debug").model.fused_attention)
+                         "--model.attention", "cudnn"])
+    assert cfg.train.bf16_params and cfg.model.attention == "cudnn"
+    assert not get_config("debug").train.bf16_params and get_config("debug").model.attention == "xla"
 
 
 @pytest.mark.slow
