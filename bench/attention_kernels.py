@@ -13,7 +13,8 @@ Shapes (batch 16, 8 heads of 64): encoder self-attention over 902 tokens (3 came
 features + latent + state), decoder cross-attention (100 queries on 902), decoder
 self-attention (100), CVAE encoder self-attention (102 tokens, padded actions masked).
 Each pallas row also checks the kernels against XLA computing the same masked, dropped softmax in
-float32 (`err`: the largest over dq, dk, dv of max |difference| / max |reference|).
+float32 (`err`: the largest over dq, dk, dv of max |difference| / max |reference|; beside it
+`xla err`, the same measure for XLA's ops with the same masks in the row's dtype: rounding alone).
 """
 
 from __future__ import annotations
@@ -89,10 +90,10 @@ def time_call(fn, args, steps: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def relative_error(got, want) -> float:
-    """Of the gradients (the loss, a sum of terms of both signs, can be near 0)."""
+def relative_errors(got, want) -> list[float]:
+    """Of dq, dk, dv (the loss, a sum of terms of both signs, can be near 0)."""
     got, want = jax.tree.leaves(got[1]), jax.tree.leaves(want[1])
-    return max(float(jnp.abs(g.astype(jnp.float32) - r).max() / jnp.abs(r).max()) for g, r in zip(got, want, strict=True))
+    return [float(jnp.abs(g.astype(jnp.float32) - r).max() / jnp.abs(r).max()) for g, r in zip(got, want, strict=True)]
 
 
 def main() -> None:
@@ -106,7 +107,8 @@ def main() -> None:
     args = p.parse_args()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     print(f"{machine()}, jax {jax.__version__}, batch {args.batch}, 8 heads of 64, dropout {RATE}", flush=True)
-    print(f"{'shape':8s} {'dtype':9s} {'impl':14s} {'compile s':>9s} {'ms fwd+bwd':>10s} {'err':>9s}", flush=True)
+    print(f"{'shape':8s} {'dtype':9s} {'impl':14s} {'compile s':>9s} {'ms fwd+bwd':>10s} {'err':>9s} {'xla err':>9s}",
+          flush=True)
     for dtype in args.dtypes:
         dt = jnp.dtype(dtype)
         impls = implementations(dt)
@@ -137,11 +139,18 @@ def main() -> None:
                             else loss_and_grads(lambda q, k, v, m, key: transformer.MultiHeadAttention.attend(
                                 types.SimpleNamespace(dropout_rate=0.0), q.astype(jnp.float32),
                                 k.astype(jnp.float32), v.astype(jnp.float32), m, None))
-                        row["err"] = relative_error(fn(*call), ref(*call))
+                        want = ref(*call)
+                        row["err_dq_dk_dv"] = relative_errors(fn(*call), want)
+                        row["err"] = max(row["err_dq_dk_dv"])
+                        if name == "pallas":  # what rounding alone gives: XLA's ops, the same masks, in dtype
+                            same = loss_and_grads(lambda q, k, v, m, key: fa.reference(
+                                q, k, v, m, rate=RATE, seed=fa.seed_words(key)))
+                            row["err_xla_same_masks"] = max(relative_errors(same(*call), want))
                 except Exception as e:  # one failing kernel must not cost the call the others
                     row["error"] = f"{type(e).__name__}: {e}"[:1500]
                 print(f"{shape:8s} {dtype:9s} {name:14s} {row.get('compile_s', float('nan')):9.1f} "
                       f"{row.get('ms', float('nan')):10.3f} {row.get('err', float('nan')):9.2e} "
+                      f"{row.get('err_xla_same_masks', float('nan')):9.2e} "
                       f"{row.get('error', '')[:200]}", flush=True)
                 with args.out.open("a") as f:
                     f.write(json.dumps(row) + "\n")
