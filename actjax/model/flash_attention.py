@@ -5,7 +5,7 @@ training. XLA's path writes the (B, H, Lq, Lk) logits, softmax, mask and their g
 memory: over the paper config's 902 image tokens that is ≈ 100 M elements per layer and per
 pass. cuDNN's fused kernel (`jax.nn.dot_product_attention`) keeps them on chip but has no dropout
 that changes from step to step (jax's API takes no key; cuDNN's own takes a Python-int seed), so
-`ModelConfig.fused_attention` drops the weight dropout altogether. This module keeps it:
+`ModelConfig.attention` "cudnn" drops the weight dropout altogether. This module keeps it:
 FlashAttention-2's tiling (Dao 2023, arXiv:2307.08691, algorithms 1-2), with the weights'
 dropout applied inside the tiles as in FlashAttention (Dao et al. 2022, arXiv:2205.14135, §3.1,
 algorithm 2 lines 11-14 and the backward's lines 14-20): the softmax normaliser sums the
