@@ -12,9 +12,9 @@ algorithm 2 lines 11-14 and the backward's lines 14-20): the softmax normaliser 
 undropped weights, the output sums the dropped ones, and the backward recomputes both from the
 saved log-sum-exp.
 
-The masks come from a counter-based hash of the element's index (b, h, i, j) keyed by two words
-of the call's PRNG key, so the forward and both backward kernels recompute the same mask
-without storing it. The hash is two keyed rounds of "lowbias32" (C. Wellons, "Hash function
+The masks come from a counter-based hash of the weight's index (h, i, j) within its batch
+element, keyed by two words of the call's PRNG key (the first mixed with the batch index), so
+the forward and both backward kernels recompute the same mask without storing it. The hash is two keyed rounds of "lowbias32" (C. Wellons, "Hash function
 prospector", 2018: two multiply-xorshift steps, bias 0.17 on his avalanche measure): 16 integer
 operations per weight, where Threefry-2x32's 20 rounds cost ≈ 120 and would cost more than the
 attention's matmuls. The masks are therefore not `jax.random.bernoulli`'s: the same keep
@@ -48,6 +48,15 @@ def _lowbias32(x):
     return x ^ (x >> np.uint32(16))
 
 
+_GOLDEN = np.uint32(0x9E3779B9)  # 2**32 / golden ratio: spreads consecutive batch indices
+
+
+def _batch_seed(seed0, b):
+    """The first key word for batch element `b`, so that counters only need to span one
+    element's (H, Lq, Lk) weights and any batch size keeps distinct masks."""
+    return _lowbias32(seed0 + jnp.asarray(b).astype(jnp.uint32) * _GOLDEN)
+
+
 def _keep(seed0, seed1, counter, threshold):
     """True where the weight with flat index `counter` (uint32) is kept."""
     return _lowbias32(_lowbias32(counter ^ seed0) ^ seed1) >= threshold
@@ -65,8 +74,9 @@ def seed_words(key: jax.Array) -> jax.Array:
 
 def dropout_mask(seed: jax.Array, rate: float, b: int, h: int, lq: int, lk: int) -> jax.Array:
     """The kernels' keep mask as a (b, h, lq, lk) bool array, for tests and references."""
-    counter = jnp.arange(b * h * lq * lk, dtype=jnp.uint32).reshape(b, h, lq, lk)
-    return _keep(seed[0], seed[1], counter, _threshold(rate))
+    counter = jnp.arange(h * lq * lk, dtype=jnp.uint32).reshape(1, h, lq, lk)
+    seed0 = _batch_seed(seed[0], jnp.arange(b)).reshape(b, 1, 1, 1)
+    return _keep(seed0, seed[1], counter, _threshold(rate))
 
 
 def reference(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | None = None) -> jax.Array:
@@ -83,14 +93,15 @@ def reference(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | No
     return out.astype(q.dtype)
 
 
-def _head_offset(n_heads: int, lq: int):
-    """Flat row index of row 0 of this program's (b, h): read at the kernel's top level, where
-    Pallas's interpreter can substitute program ids (not inside a loop body)."""
-    return ((pl.program_id(1) * n_heads + pl.program_id(2)) * lq).astype(jnp.uint32)
+def _program_keys(seed_ref, lq: int):
+    """(first key word of this program's batch element, flat index of its head's row 0). Read
+    at the kernel's top level, where Pallas's interpreter can substitute program ids (not
+    inside a loop body)."""
+    return _batch_seed(seed_ref[0], pl.program_id(1)), (pl.program_id(2) * lq).astype(jnp.uint32)
 
 
 def _row_counters(head_offset, lk: int, rows):
-    """Flat mask index of element (b, h, row, 0) for rows `rows` of the head at `head_offset`."""
+    """Flat mask index of element (h, row, 0) for rows `rows` of the head at `head_offset`."""
     return (head_offset + rows.astype(jnp.uint32)) * np.uint32(lk)
 
 
@@ -101,12 +112,12 @@ def _scores(q, k, valid, scale):
 
 
 def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
-                    scale, rate, n_heads, lq, lk):
+                    scale, rate, lq, lk):
     i = pl.program_id(0)
     bq, d = q_ref.shape
     q = q_ref[...]
-    seed0, seed1 = seed_ref[0], seed_ref[1]
-    row0 = _row_counters(_head_offset(n_heads, lq), lk, i * bq + jnp.arange(bq))
+    (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
+    row0 = _row_counters(head, lk, i * bq + jnp.arange(bq))
 
     def body(j, carry):
         o, m, norm = carry
@@ -143,14 +154,13 @@ def _grad_terms(q, k, v, do, lse, delta, valid, keep, scale, rate):
 
 
 def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
-                 scale, rate, n_heads, lq, lk):
+                 scale, rate, lq, lk):
     j = pl.program_id(0)
     bk, d = k_ref.shape
     k, v = k_ref[...], v_ref[...]
     valid = valid_ref[...] > 0
-    seed0, seed1 = seed_ref[0], seed_ref[1]
+    (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
     col = (j * bk + jnp.arange(bk)).astype(jnp.uint32)
-    head = _head_offset(n_heads, lq)
 
     def body(i, carry):
         dk, dv = carry
@@ -172,12 +182,12 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
 
 
 def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *,
-               scale, rate, n_heads, lq, lk):
+               scale, rate, lq, lk):
     i = pl.program_id(0)
     bq, d = q_ref.shape
     q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
-    seed0, seed1 = seed_ref[0], seed_ref[1]
-    row0 = _row_counters(_head_offset(n_heads, lq), lk, i * bq + jnp.arange(bq))
+    (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
+    row0 = _row_counters(head, lk, i * bq + jnp.arange(bq))
 
     def body(j, dq):
         cols = pl.ds(j * BLOCK, BLOCK)
@@ -232,7 +242,7 @@ def _attention(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
 def _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
     b, lq_pad, h, d = q.shape
     lk_pad = k.shape[1]
-    static = dict(scale=scale, rate=rate, n_heads=h, lq=lq, lk=lk)
+    static = dict(scale=scale, rate=rate, lq=lq, lk=lk)
     o, lse = _call(
         _forward_kernel, (lq_pad // BLOCK, b, h),
         [_SEED_SPEC, _seq_spec(BLOCK, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
@@ -256,7 +266,7 @@ def _attention_bwd(scale, rate, lq, lk, interpret, residuals, do):
     # rowsum(dO * O) = sum_j P_ij dP_ij also with dropout (FlashAttention-2 §3.1.2 / Dao 2022 eq. 4)
     delta = jnp.einsum("blhd,blhd->bhl", do.astype(jnp.float32), o.astype(jnp.float32))
     do = do.astype(q.dtype)
-    static = dict(scale=scale, rate=rate, n_heads=h, lq=lq, lk=lk)
+    static = dict(scale=scale, rate=rate, lq=lq, lk=lk)
     dk, dv = _call(
         _dkdv_kernel, (lk_pad // BLOCK, b, h),
         [_SEED_SPEC, _seq_spec(None, lq_pad, d), _seq_spec(BLOCK, lk_pad, d), _seq_spec(BLOCK, lk_pad, d),
@@ -299,6 +309,8 @@ def attention(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | No
         raise ValueError(f"flash attention needs a power-of-two head size >= 16, got {d}")
     if rate > 0.0 and seed is None:
         raise ValueError("flash attention with dropout needs the call's seed words (seed_words(key))")
+    if h * lq * lk >= 2**32:  # the uint32 counters of one batch element would wrap
+        raise ValueError(f"flash attention: {h} heads x {lq} x {lk} weights exceed 2**32 per batch element")
     seed = jnp.zeros((2,), jnp.uint32) if seed is None else seed.astype(jnp.uint32)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"

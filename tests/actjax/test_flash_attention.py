@@ -53,6 +53,9 @@ def test_dropout_masks_keep_the_rate_and_change_with_the_key():
     assert abs(float(1 - a.mean()) - rate) < 4 * np.sqrt(rate * (1 - rate) / n)  # 4 sigma
     both = float((~a & ~b).mean())  # independent masks drop the same weight with p rate**2
     assert abs(both - rate**2) < 4 * np.sqrt(rate**2 / n)
+    # batch elements share counters but not keys: their masks are independent too
+    across = float((~a[0] & ~a[1]).mean())
+    assert abs(across - rate**2) < 4 * np.sqrt(rate**2 / a[0].size)
     # neighbouring weights are not correlated (a counter hash's usual failure)
     assert abs(float(jnp.corrcoef(a[..., 1:].ravel(), a[..., :-1].ravel())[0, 1])) < 0.01
 
