@@ -20,7 +20,6 @@ float32 (`err`: the largest over dq, dk, dv of max |difference| / max |reference
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 import types
@@ -31,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_throughput import machine  # noqa: E402
+from train_throughput import append_row, machine  # noqa: E402
 
 from actjax.model import flash_attention as fa  # noqa: E402
 from actjax.model import transformer  # noqa: E402
@@ -152,8 +151,7 @@ def main() -> None:
                       f"{row.get('ms', float('nan')):10.3f} {row.get('err', float('nan')):9.2e} "
                       f"{row.get('err_xla_same_masks', float('nan')):9.2e} "
                       f"{row.get('error', '')[:200]}", flush=True)
-                with args.out.open("a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_row(args.out, row)
 
 
 if __name__ == "__main__":

@@ -70,6 +70,12 @@ def machine() -> str:
     return f"{jax.device_count()}x {d.device_kind}"
 
 
+def append_row(path: Path, row: dict) -> None:
+    """One JSON line, written as soon as it is measured (a later case that crashes keeps it)."""
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
 def loadavg() -> str:
     try:
         return Path("/proc/loadavg").read_text().split()[0]
@@ -260,8 +266,7 @@ def main_runs(args) -> None:
                         console.print(f"{name} batch {batch} {dtype}, R = {n_runs} ...")
                         r = {"machine": where, "jax": jax.__version__, "config": name, "batch": batch,
                              "dtype": dtype, "timed_steps": steps, **bench(*bench_args)}
-                        with args.out.open("a") as f:  # each row as soon as it is measured
-                            f.write(json.dumps(r) + "\n")
+                        append_row(args.out, r)
                         if args.append_results:
                             append_run_rows([r], args.note)
                         compile_s = "-" if r["compile_s"] is None else f"{r['compile_s']:.1f}"

@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -65,7 +64,7 @@ import numpy as np
 from jax.extend import core as jcore
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_throughput import build_step, machine  # noqa: E402
+from train_throughput import append_row, build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
 from actjax.model import dropout, resnet, transformer  # noqa: E402
@@ -372,8 +371,7 @@ def main() -> None:
                   f"{r['tflop_per_s'] or float('nan'):.0f} TFLOP/s  MFU {share or float('nan'):.1%} "
                   f"(dots/convs only {share_mm or float('nan'):.1%})  "
                   f"first loss {r['first_loss']:.5f} grad norm {r['first_grad_norm']:.5f}", flush=True)
-        with args.out.open("a") as f:
-            f.write(json.dumps(r) + "\n")
+        append_row(args.out, r)
 
 
 if __name__ == "__main__":
