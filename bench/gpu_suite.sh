@@ -16,7 +16,7 @@
 #                   summarised per kernel kind and model part (bench/profile_train.py) [~130 s each]
 #   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
 #                   (bench/train_variants.py: baseline, maxpool_vjp, s2d_conv1, sdpa, bf16_params,
-#                   strided_maxpool, fold_bn, rbg; join with + to combine) [~100 s + ~60 s a variant]
+#                   strided_maxpool, fold_bn, flash, rbg; join with + to combine) [~100 s + ~60 s a variant]
 #   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
 #                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]
 #   variants32:V[,V..] the same in float32 (bf16_params is bf16 only)
