@@ -13,7 +13,11 @@
 #   eval            whole sim.eval program, N = 1024, 4096
 #   mjx:T[,T..]     MJX control-step throughput per task at batch 1, 64, 1024
 #   profile:D[,D..] jax.profiler trace of the batch-16 train step in dtype D (float32, bfloat16),
-#                   summarised per kernel kind and model part (bench/profile_train.py) [~130 s each]
+#                   summarised per kernel kind and model part (bench/profile_train.py) [~130 s each];
+#                   D@V profiles variant V of train_variants.py (bfloat16@flash)
+#   flash21         why model.attention "flash" slowed the step (bench/RESULTS.md): LeRobot at batch
+#                   16, then bf16 baseline, flash and sdpa in one process, then baseline and flash with
+#                   XLA's CUDA graphs off [≈ 9 min on an H100]; follow with profile:bfloat16@flash
 #   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
 #                   (bench/train_variants.py: baseline, maxpool_vjp, s2d_conv1, sdpa, bf16_params,
 #                   strided_maxpool, fold_bn, flash, rbg; join with + to combine) [~100 s + ~60 s a variant]
@@ -59,7 +63,7 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
-[ $# -gt 0 ] || { sed -n 2,48p "$0"; exit 2; }
+[ $# -gt 0 ] || { sed -n 2,49p "$0"; exit 2; }
 parts=() study_args=() study_out=""
 while [ $# -gt 0 ]; do  # `study` takes every argument after it
   if [ "$1" = study ]; then shift; study_args=("$@"); parts+=(study); break; fi
@@ -67,8 +71,8 @@ while [ $# -gt 0 ]; do  # `study` takes every argument after it
 done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | perf21 | runs:* | attn | study) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, runs:R, attn, study ARGS)"; exit 2 ;;
+  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | perf21 | flash21 | runs:* | attn | study) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, flash21, runs:R, attn, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -172,11 +176,21 @@ for part in "${parts[@]}"; do
       || echo "the compilation cache stays behind (more than one 15 MiB part): the next call compiles again" \
       | tee -a "$OUT/study.log" ;;
   profile:*)
-    for dt in $(echo "${part#profile:}" | tr , ' '); do
-      step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --out /tmp/profile
-      cp /tmp/profile/profile_"$dt"_b16.json "$OUT"/ 2>/dev/null
-      xplane=$(find /tmp/profile/trace_"$dt"_b16 -name '*.xplane.pb' | head -1)
-      [ -n "$xplane" ] && gzip -c "$xplane" >"$OUT/xplane_${dt}_b16.pb.gz"  # for xprof, back here
+    for item in $(echo "${part#profile:}" | tr , ' '); do  # D or D@VARIANT
+      dt=${item%%@*} variant=baseline
+      [[ $item == *@* ]] && variant=${item#*@}
+      tag=${dt}_b16
+      [ "$variant" = baseline ] || tag=${tag}_${variant//+/-}  # profile_train.py's file tag
+      step 240 profile_train.log python3 bench/profile_train.py --batch 16 --dtype "$dt" --variant "$variant" --out /tmp/profile
+      cp /tmp/profile/profile_"$tag".json "$OUT"/ 2>/dev/null
+      xplane=$(find /tmp/profile/trace_"$tag" -name '*.xplane.pb' | head -1)
+      [ -n "$xplane" ] && gzip -c "$xplane" >"$OUT/xplane_${tag}.pb.gz"  # for xprof, back here
     done ;;
+  flash21)
+    lerobot_batches :16
+    step 300 train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 --variants \
+      baseline flash sdpa --out "$OUT/train_variants.jsonl"
+    XLA_FLAGS=--xla_gpu_enable_command_buffer= step 200 train_variants.log python3 bench/train_variants.py \
+      --batch 16 --dtype bfloat16 --variants baseline flash --out "$OUT/train_variants_no_graphs.jsonl" ;;
   esac
 done
