@@ -105,6 +105,14 @@ def _row_counters(head_offset, lk: int, rows):
     return (head_offset + rows.astype(jnp.uint32)) * np.uint32(lk)
 
 
+def _tile_keep(seed0, seed1, row_counters, cols, rate: float):
+    """Keep mask of one tile (None without dropout): rows' flat counters (`_row_counters`)
+    plus the tile's column indices, the same in the forward and both backward kernels."""
+    if rate == 0.0:
+        return None
+    return _keep(seed0, seed1, row_counters[:, None] + cols.astype(jnp.uint32)[None, :], _threshold(rate))
+
+
 def _scores(q, k, valid, scale):
     """Logits in log2 units, masked keys at a large negative value."""
     s = plgpu.dot(q, k.T) * (scale * _LOG2E)
@@ -128,9 +136,9 @@ def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
         correction = jnp.exp2(m - m_new)
         p = jnp.exp2(s - m_new[:, None])
         norm = norm * correction + p.sum(axis=-1)  # the normaliser sums the undropped weights
-        if rate > 0.0:
-            counter = row0[:, None] + (j * BLOCK + jnp.arange(BLOCK)).astype(jnp.uint32)[None, :]
-            p = jnp.where(_keep(seed0, seed1, counter, _threshold(rate)), p, 0.0)
+        keep = _tile_keep(seed0, seed1, row0, j * BLOCK + jnp.arange(BLOCK), rate)
+        if keep is not None:
+            p = jnp.where(keep, p, 0.0)
         o = o * correction[:, None] + plgpu.dot(p.astype(v.dtype), v)
         return o, m_new, norm
 
@@ -160,16 +168,13 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
     k, v = k_ref[...], v_ref[...]
     valid = valid_ref[...] > 0
     (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
-    col = (j * bk + jnp.arange(bk)).astype(jnp.uint32)
+    cols = j * bk + jnp.arange(bk)
 
     def body(i, carry):
         dk, dv = carry
         rows = pl.ds(i * BLOCK, BLOCK)
         q, do = q_ref[rows, :], do_ref[rows, :]
-        keep = None
-        if rate > 0.0:
-            counter = _row_counters(head, lk, i * BLOCK + jnp.arange(BLOCK))[:, None] + col[None, :]
-            keep = _keep(seed0, seed1, counter, _threshold(rate))
+        keep = _tile_keep(seed0, seed1, _row_counters(head, lk, i * BLOCK + jnp.arange(BLOCK)), cols, rate)
         p_dropped, ds = _grad_terms(q, k, v, do, lse_ref[rows], delta_ref[rows], valid, keep, scale, rate)
         dv = dv + plgpu.dot(p_dropped.astype(do.dtype).T, do)
         dk = dk + plgpu.dot(ds.astype(q.dtype).T, q)
@@ -192,10 +197,7 @@ def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_
     def body(j, dq):
         cols = pl.ds(j * BLOCK, BLOCK)
         k, v = k_ref[cols, :], v_ref[cols, :]
-        keep = None
-        if rate > 0.0:
-            counter = row0[:, None] + (j * BLOCK + jnp.arange(BLOCK)).astype(jnp.uint32)[None, :]
-            keep = _keep(seed0, seed1, counter, _threshold(rate))
+        keep = _tile_keep(seed0, seed1, row0, j * BLOCK + jnp.arange(BLOCK), rate)
         _, ds = _grad_terms(q, k, v, do, lse, delta, valid_ref[cols] > 0, keep, scale, rate)
         return dq + plgpu.dot(ds.astype(k.dtype), k)
 
