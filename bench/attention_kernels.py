@@ -66,11 +66,17 @@ def implementations(dtype):
             "pallas_nodrop": pallas_nodrop}
 
 
-def reference(q, k, v, mask, key):
-    """The pallas kernels' function in float32 XLA: same hash masks, softmax over unmasked keys."""
-    q, k, v = (x.astype(jnp.float32) for x in (q, k, v))
-    with jax.default_matmul_precision("highest"):
-        return fa.reference(q, k, v, mask, rate=RATE, seed=fa.seed_words(key))
+def reference(rate: float, dtype=jnp.float32):
+    """The pallas kernels' function in XLA ops (same hash masks, softmax over unmasked keys) with
+    inputs cast to `dtype`: float32 at full precision is the truth; the row's dtype at XLA's
+    default precision is what rounding alone gives."""
+    precision = "highest" if dtype == jnp.float32 else None
+
+    def f(q, k, v, mask, key):
+        q, k, v = (x.astype(dtype) for x in (q, k, v))
+        with jax.default_matmul_precision(precision):
+            return fa.reference(q, k, v, mask, rate=rate, seed=fa.seed_words(key))
+    return f
 
 
 def loss_and_grads(f):
@@ -93,6 +99,17 @@ def relative_errors(got, want) -> list[float]:
     """Of dq, dk, dv (the loss, a sum of terms of both signs, can be near 0)."""
     got, want = jax.tree.leaves(got[1]), jax.tree.leaves(want[1])
     return [float(jnp.abs(g.astype(jnp.float32) - r).max() / jnp.abs(r).max()) for g, r in zip(got, want, strict=True)]
+
+
+def errors(name: str, fn, call, dtype) -> dict:
+    """The pallas row's errors against float32 (and, with dropout, XLA's in `dtype` beside them)."""
+    rate = RATE if name == "pallas" else 0.0
+    want = loss_and_grads(reference(rate))(*call)
+    row = {"err_dq_dk_dv": relative_errors(fn(*call), want)}
+    row["err"] = max(row["err_dq_dk_dv"])
+    if rate > 0.0:
+        row["err_xla_same_masks"] = max(relative_errors(loss_and_grads(reference(rate, dtype))(*call), want))
+    return row
 
 
 def main() -> None:
@@ -134,17 +151,7 @@ def main() -> None:
                     row["compile_s"] = round(time.perf_counter() - t0, 2)
                     row["ms"] = round(time_call(fn, call, args.steps), 3)
                     if name.startswith("pallas"):
-                        ref = loss_and_grads(lambda q, k, v, m, key: reference(q, k, v, m, key)) if name == "pallas" \
-                            else loss_and_grads(lambda q, k, v, m, key: transformer.MultiHeadAttention.attend(
-                                types.SimpleNamespace(dropout_rate=0.0), q.astype(jnp.float32),
-                                k.astype(jnp.float32), v.astype(jnp.float32), m, None))
-                        want = ref(*call)
-                        row["err_dq_dk_dv"] = relative_errors(fn(*call), want)
-                        row["err"] = max(row["err_dq_dk_dv"])
-                        if name == "pallas":  # what rounding alone gives: XLA's ops, the same masks, in dtype
-                            same = loss_and_grads(lambda q, k, v, m, key: fa.reference(
-                                q, k, v, m, rate=RATE, seed=fa.seed_words(key)))
-                            row["err_xla_same_masks"] = max(relative_errors(same(*call), want))
+                        row.update(errors(name, fn, call, dt))
                 except Exception as e:  # one failing kernel must not cost the call the others
                     row["error"] = f"{type(e).__name__}: {e}"[:1500]
                 print(f"{shape:8s} {dtype:9s} {name:14s} {row.get('compile_s', float('nan')):9.1f} "
