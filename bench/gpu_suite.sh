@@ -24,6 +24,8 @@
 #   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
 #                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]
 #   variants32:V[,V..] the same in float32 (bf16_params is bf16 only)
+#   nhwc32:V[,V..]  the same in float32 with XLA_FLAGS=--xla_gpu_force_conv_nhwc=true (XLA's
+#                   float32 convolutions are NCHW by default)
 #   lerobot:B[,B..] LeRobot's train step at these batches only, fp32/bf16 [~20 s a case]
 #   perf21          issue 21 in one call (≈ 8 min on an H100, ≈ 5 on an H200): LeRobot at batch 16,
 #                   then per dtype one train_variants process: bf16 baseline, the exact candidates
@@ -71,8 +73,8 @@ while [ $# -gt 0 ]; do  # `study` takes every argument after it
 done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | perf21 | flash21 | runs:* | attn | study) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, perf21, flash21, runs:R, attn, study ARGS)"; exit 2 ;;
+  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | study) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -150,6 +152,10 @@ for part in "${parts[@]}"; do
     cp bench/RESULTS.md "$OUT/RESULTS_after_runs.md" ;;
   attn)
     step 150 attention_kernels.log python3 bench/attention_kernels.py --out "$OUT/attention_kernels.jsonl" ;;
+  nhwc32:*)
+    # XLA lays out bf16 convolutions NHWC (tensor cores want channels last) but float32 ones NCHW
+    XLA_FLAGS=--xla_gpu_force_conv_nhwc=true step 270 train_variants.log python3 bench/train_variants.py \
+      --batch 16 --dtype float32 --variants $(echo "${part#nhwc32:}" | tr , " ") --out "$OUT/train_variants_nhwc.jsonl" ;;
   variants32:*)
     step 270 train_variants.log python3 bench/train_variants.py --batch 16 --dtype float32 \
       --variants $(echo "${part#variants32:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;

@@ -52,6 +52,7 @@ import argparse
 import contextlib
 import dataclasses
 import math
+import os
 import sys
 import time
 import traceback
@@ -315,7 +316,8 @@ def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> 
     ms = 1e3 * float(np.median(times))
     return {"variant": name, "exact": all(VARIANTS[p].exact for p in name.split("+")),
             "machine": machine(), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
-            "config": config, "batch": batch, "dtype": dtype, "compile_s": round(compile_s, 1),
+            "config": config, "batch": batch, "dtype": dtype,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "compile_s": round(compile_s, 1),
             "ms_per_step": round(ms, 2), "ms_p90": round(1e3 * float(np.percentile(times, 90)), 2),
             "ms_per_step_pipelined": round(1e3 * pipelined_s, 2),
             "samples_per_s": round(batch / pipelined_s, 1), "hlo_flops": compiled_flops(step),
