@@ -20,7 +20,8 @@
 #                   XLA's CUDA graphs off [≈ 9 min on an H100]; follow with profile:bfloat16@flash
 #   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
 #                   (bench/train_variants.py: baseline, maxpool_vjp, s2d_conv1, sdpa, bf16_params,
-#                   strided_maxpool, fold_bn, flash, rbg; join with + to combine) [~100 s + ~60 s a variant]
+#                   strided_maxpool, fold_bn, flash, lerobot_arch, rbg; join with + to combine)
+#                   [~100 s + ~60 s a variant; VARIANTS_LIMIT_S=N raises the 270 s limit]
 #   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
 #                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]
 #   variants32:V[,V..] the same in float32 (bf16_params is bf16 only)
@@ -143,7 +144,7 @@ for part in "${parts[@]}"; do
         --batches 1 64 1024 --out "$OUT/mjx_throughput.jsonl"
     done ;;
   variants:*)
-    step 270 train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 \
+    step "${VARIANTS_LIMIT_S:-270}" train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 \
       --variants $(echo "${part#variants:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;
   runs:*)
     step 540 train_runs.log python3 bench/train_throughput.py --configs foam_stop_act_o_tau \

@@ -29,6 +29,10 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
   flash             the config option model.attention "flash": actjax.model.flash_attention's
                     Pallas kernels (Triton), fused like sdpa's, with the attention-weight dropout
                     kept (hash masks: the same keep probability, not the default's draws)
+  lerobot_arch      LeRobot's own architecture: one decoder layer (LeRobot's n_decoder_layers=1,
+                    the original ACT's effective depth), where the paper config runs 7. Another
+                    model, not a speed-up: the like-for-like row beside reference_lerobot.py;
+                    its MFU counts its own FLOPs
   rbg               dropout bits from XLA's RngBitGenerator (`jax_default_prng_impl=rbg`)
                     instead of threefry
 Dropout on the CPU (the small sim configs: --config foam_stop_act_o_tau --batch 32 --dtype float32);
@@ -243,6 +247,7 @@ class Variant:
     # config field overrides: a variant that is a config option sets it instead of patching
     model: dict = dataclasses.field(default_factory=dict)
     train: dict = dataclasses.field(default_factory=dict)
+    own_flops: bool = False  # another model: MFU from its own FLOPs, not the baseline's
 
 
 VARIANTS = {
@@ -254,6 +259,7 @@ VARIANTS = {
     "strided_maxpool": Variant(strided_maxpool, True),
     "fold_bn": Variant(fold_bn, True),
     "flash": Variant(contextlib.nullcontext, False, model={"attention": "flash"}),
+    "lerobot_arch": Variant(contextlib.nullcontext, False, model={"n_decoder_layers": 1}, own_flops=True),
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),
@@ -328,7 +334,8 @@ def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> 
 def add_mfu(row: dict, base: dict | None) -> dict:
     """`row` with MFU from the model's FLOPs: the baseline's (a variant's own program may count
     more, e.g. s2d_conv1's zero taps, or less, e.g. a fused attention XLA cannot see into)."""
-    ref = base or row
+    own = any(VARIANTS[p].own_flops for p in row["variant"].split("+"))
+    ref = row if own or base is None else base
     s, dtype, kind = row["ms_per_step_pipelined"] / 1e3, row["dtype"], row["device_kind"]
     return {**row, "model_flops": ref["hlo_flops"], "model_matmul_flops": ref["matmul_flops"],
             "model_flops_from": ref["variant"], **mfu(ref["hlo_flops"], s, dtype, kind),
