@@ -41,6 +41,10 @@ the first three give the same masks, so the same loss:
                     lowers on the CPU to rolled while loops (5 passes over each mask)
   fused_every_use   the unrolled threefry (actjax.model.dropout) without the exp that stops XLA
                     from re-hashing a mask inside each fusion that reads it
+  hash_dropout      residual and FFN dropout masks from flash attention's 16-operation hash
+                    (flash_attention.hash_keep) without the exp that makes XLA store each mask:
+                    recomputed inside every fusion that reads it, never written to memory. The
+                    same keep probability, other masks (like flash's)
   no_dropout        dropout off: what dropout costs at most (another loss)
 MFU = model FLOPs / pipelined step time / the card's dense peak (`card_peaks`; float32 against both
 its non-tensor and its TF32 peak). Model FLOPs are the baseline's (of the variant itself when no
@@ -72,7 +76,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import append_row, build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
-from actjax.model import dropout, resnet, transformer  # noqa: E402
+from actjax.model import dropout, flash_attention, resnet, transformer  # noqa: E402
 
 # Dense (no sparsity) peaks in TFLOP/s from NVIDIA's data sheets: bf16 tensor cores, TF32 tensor
 # cores (what XLA uses for float32 dots and convs on these cards by default) and float32 without
@@ -235,6 +239,17 @@ def fused_every_use():
                              lambda key, p, shape: dropout.keep_mask(key, p, shape).astype(np.float32))
 
 
+def _hash_dropout(x, rate, keys):
+    if keys is None or rate == 0.0:
+        return x
+    keep = flash_attention.hash_keep(flash_attention.seed_words(keys()), rate, x.shape)
+    return jax.numpy.where(keep, x / (1.0 - rate), jax.numpy.zeros((), x.dtype)).astype(x.dtype)
+
+
+def hash_dropout():
+    return mock.patch.object(transformer, "dropout", _hash_dropout)
+
+
 def no_dropout():
     return mock.patch.object(transformer, "dropout", lambda x, rate, keys: x)
 
@@ -263,6 +278,7 @@ VARIANTS = {
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),
+    "hash_dropout": Variant(hash_dropout, False),
     "no_dropout": Variant(no_dropout, False),
 }
 
@@ -331,11 +347,17 @@ def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> 
             "first_loss": first["loss"], "first_grad_norm": first["grad_norm"], "loss": loss}
 
 
-def add_mfu(row: dict, base: dict | None) -> dict:
-    """`row` with MFU from the model's FLOPs: the baseline's (a variant's own program may count
-    more, e.g. s2d_conv1's zero taps, or less, e.g. a fused attention XLA cannot see into)."""
-    own = any(VARIANTS[p].own_flops for p in row["variant"].split("+"))
-    ref = row if own or base is None else base
+def model_of(variant: str) -> str:
+    """The variant that defines `variant`'s model: its parts that change the model (own_flops),
+    else the baseline (lerobot_arch+flash -> lerobot_arch, flash -> baseline)."""
+    return "+".join(p for p in variant.split("+") if VARIANTS[p].own_flops) or "baseline"
+
+
+def add_mfu(row: dict, measured: dict[str, dict]) -> dict:
+    """`row` with MFU from its model's FLOPs, those of `model_of` its variant where that ran in
+    this process (a variant's own program may count more, e.g. s2d_conv1's zero taps, or less,
+    e.g. a fused attention whose dots XLA and the jaxpr walker cannot see into), else its own."""
+    ref = measured.get(model_of(row["variant"]), row)
     s, dtype, kind = row["ms_per_step_pipelined"] / 1e3, row["dtype"], row["device_kind"]
     return {**row, "model_flops": ref["hlo_flops"], "model_matmul_flops": ref["matmul_flops"],
             "model_flops_from": ref["variant"], **mfu(ref["hlo_flops"], s, dtype, kind),
@@ -359,7 +381,8 @@ def main() -> None:
     print(f"{machine()}, jax {jax.__version__}: {args.config} batch {args.batch} {args.dtype}; "
           f"peaks {card_peaks(kind) or 'unknown for ' + kind} TFLOP/s", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    base_ms = base = None
+    base_ms = None
+    measured: dict[str, dict] = {}
     for v in args.variants:
         try:
             r = time_variant(v, args.config, args.batch, args.dtype, args.steps)
@@ -369,8 +392,8 @@ def main() -> None:
                  "machine": machine(), "error": f"{type(e).__name__}: {e}"[:2000]}
             print(f"{v:40s} FAILED: {r['error'][:300]}", flush=True)
         else:
-            base = r if v == "baseline" else base
-            r = add_mfu(r, base)
+            measured[v] = r
+            r = add_mfu(r, measured)
             base_ms = base_ms or r["ms_per_step_pipelined"]
             share = r.get("mfu_bfloat16") or r.get("mfu_tf32")
             share_mm = r.get("mfu_matmul_bfloat16") or r.get("mfu_matmul_tf32")

@@ -72,6 +72,17 @@ def seed_words(key: jax.Array) -> jax.Array:
     return jax.random.bits(key, (2,), jnp.uint32)
 
 
+def hash_keep(seed: jax.Array, rate: float, shape: tuple[int, ...]) -> jax.Array:
+    """The kernels' hash as a keep mask of any `shape` (one flat counter over the whole array):
+    a dropout mask that XLA can recompute inside every fusion that reads it, 16 integer
+    operations an element, instead of storing it (bench/train_variants.py's hash_dropout)."""
+    n = math.prod(shape)
+    if n >= 2**32:
+        raise ValueError(f"hash_keep: {n} elements exceed the uint32 counter")
+    counter = jnp.arange(n, dtype=jnp.uint32).reshape(shape)
+    return _keep(seed[0], seed[1], counter, _threshold(rate))
+
+
 def dropout_mask(seed: jax.Array, rate: float, b: int, h: int, lq: int, lk: int) -> jax.Array:
     """The kernels' keep mask as a (b, h, lq, lk) bool array, for tests and references."""
     counter = jnp.arange(h * lq * lk, dtype=jnp.uint32).reshape(1, h, lq, lk)

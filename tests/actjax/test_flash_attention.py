@@ -60,6 +60,15 @@ def test_dropout_masks_keep_the_rate_and_change_with_the_key():
     assert abs(float(jnp.corrcoef(a[..., 1:].ravel(), a[..., :-1].ravel())[0, 1])) < 0.01
 
 
+def test_hash_keep_masks_any_shape_at_the_rate_and_changes_with_the_key():
+    rate, shape = 0.1, (16, 902, 64)
+    a, b = (fa.hash_keep(fa.seed_words(jax.random.key(i)), rate, shape) for i in (0, 1))
+    assert a.shape == shape
+    n = a.size
+    assert abs(float(1 - a.mean()) - rate) < 4 * np.sqrt(rate * (1 - rate) / n)
+    assert abs(float((~a & ~b).mean()) - rate**2) < 4 * np.sqrt(rate**2 / n)
+
+
 def test_bad_calls_name_the_problem():
     q, k, v, _, _ = _inputs(d=24, masked=False)
     with pytest.raises(ValueError, match="power-of-two head size"):
