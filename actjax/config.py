@@ -92,6 +92,7 @@ class Variant(enum.Enum):
 # "config" the checkpoint's, "auto" this host's faster one (actjax.model.precision.inference_dtype).
 InferenceDtype = Literal["config", "auto", "float32", "bfloat16"]
 AttentionKernel = Literal["xla", "flash", "cudnn"]  # ModelConfig.attention
+DropoutMasks = Literal["threefry", "hash"]  # ModelConfig.dropout_masks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +147,13 @@ class ModelConfig:
     # docs/results/fused-attention-2026-12-24/), "cudnn" cost no success. Inference (no dropout)
     # is the same up to rounding with each. Speeds: bench/RESULTS.md.
     attention: AttentionKernel = "xla"
+    # Where dropout's keep masks come from (transformer.dropout). "threefry": jax.random.bernoulli's
+    # masks bit for bit (actjax.model.dropout), hashed once and stored (every run of the study).
+    # "hash": flash attention's 16-operation counter hash (flash_attention.hash_keep), which XLA
+    # recomputes inside each fusion that reads a mask instead of storing it: the same keep
+    # probability, other masks. On the 2-core CPU the small sim configs' train step costs about
+    # what it does without dropout (bench/RESULTS.md).
+    dropout_masks: DropoutMasks = "threefry"
 
     @staticmethod
     def migrate_json(fields: dict) -> dict:
@@ -187,6 +195,7 @@ class ModelConfig:
         _check_choice(self, "backbone_norm", ("frozen_bn", "group_norm"))
         _check_choice(self, "compute_dtype", ("float32", "bfloat16"))
         _check_choice(self, "attention", typing.get_args(AttentionKernel))
+        _check_choice(self, "dropout_masks", typing.get_args(DropoutMasks))
 
     # Derived sizes -----------------------------------------------------------------------------
     @property

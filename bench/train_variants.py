@@ -41,9 +41,9 @@ the first three give the same masks, so the same loss:
                     lowers on the CPU to rolled while loops (5 passes over each mask)
   fused_every_use   the unrolled threefry (actjax.model.dropout) without the exp that stops XLA
                     from re-hashing a mask inside each fusion that reads it
-  hash_dropout      residual and FFN dropout masks from flash attention's 16-operation hash
-                    (flash_attention.hash_keep) without the exp that makes XLA store each mask:
-                    recomputed inside every fusion that reads it, never written to memory. The
+  hash_dropout      the config option model.dropout_masks "hash": every dropout mask from flash
+                    attention's 16-operation hash (flash_attention.hash_keep) instead of threefry,
+                    recomputed inside each fusion that reads it, never written to memory. The
                     same keep probability, other masks (like flash's)
   no_dropout        dropout off: what dropout costs at most (another loss)
 MFU = model FLOPs / pipelined step time / the card's dense peak (`card_peaks`; float32 against both
@@ -76,7 +76,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import append_row, build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
-from actjax.model import dropout, flash_attention, resnet, transformer  # noqa: E402
+from actjax.model import dropout, resnet, transformer  # noqa: E402
 
 # Dense (no sparsity) peaks in TFLOP/s from NVIDIA's data sheets: bf16 tensor cores, TF32 tensor
 # cores (what XLA uses for float32 dots and convs on these cards by default) and float32 without
@@ -239,17 +239,6 @@ def fused_every_use():
                              lambda key, p, shape: dropout.keep_mask(key, p, shape).astype(np.float32))
 
 
-def _hash_dropout(x, rate, keys):
-    if keys is None or rate == 0.0:
-        return x
-    keep = flash_attention.hash_keep(flash_attention.seed_words(keys()), rate, x.shape)
-    return jax.numpy.where(keep, x / (1.0 - rate), jax.numpy.zeros((), x.dtype)).astype(x.dtype)
-
-
-def hash_dropout():
-    return mock.patch.object(transformer, "dropout", _hash_dropout)
-
-
 def no_dropout():
     return mock.patch.object(transformer, "dropout", lambda x, rate, keys: x)
 
@@ -278,7 +267,7 @@ VARIANTS = {
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),
-    "hash_dropout": Variant(hash_dropout, False),
+    "hash_dropout": Variant(contextlib.nullcontext, False, model={"dropout_masks": "hash"}),
     "no_dropout": Variant(no_dropout, False),
 }
 

@@ -140,7 +140,7 @@ class ACT(nnx.Module):
         batch_shape = tuple(obs["qpos"].shape[:-1])
         obs = jax.tree.map(lambda x: x.reshape(-1, *x.shape[len(batch_shape):]), obs)
         b = obs["qpos"].shape[0]
-        dropout_keys = Keys(jax.random.fold_in(key, 1)) if train else None
+        dropout_keys = Keys(jax.random.fold_in(key, 1), c.dropout_masks) if train else None
 
         state = obs["qpos"].astype(jnp.float32)
         if c.effort_dim:

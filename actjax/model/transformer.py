@@ -14,18 +14,20 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from actjax.config import AttentionKernel
+from actjax.config import AttentionKernel, DropoutMasks
 from actjax.model import flash_attention, init
 from actjax.model.dropout import dropout_keep, fold_in
 from actjax.model.precision import dot_output_dtype
 
 
 class Keys:
-    """A deterministic stream of PRNG keys: the n-th call returns fold_in(key, n)."""
+    """A deterministic stream of PRNG keys: the n-th call returns fold_in(key, n); `masks` says
+    how `dropout` turns a key into a keep mask (ModelConfig.dropout_masks)."""
 
-    def __init__(self, key: jax.Array):
+    def __init__(self, key: jax.Array, masks: DropoutMasks = "threefry"):
         self.key = key
         self.count = 0
+        self.masks = masks
 
     def __call__(self) -> jax.Array:
         self.count += 1
@@ -35,7 +37,10 @@ class Keys:
 def dropout(x, rate: float, keys: Keys | None):
     if keys is None or rate == 0.0:
         return x
-    keep = dropout_keep(keys(), 1.0 - rate, x.shape) > 0  # jax.random.bernoulli's masks, hashed once
+    if keys.masks == "hash":  # recomputed where it is read, never stored
+        keep = flash_attention.hash_keep(flash_attention.seed_words(keys()), rate, x.shape)
+    else:
+        keep = dropout_keep(keys(), 1.0 - rate, x.shape) > 0  # jax.random.bernoulli's masks, hashed once
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
 
 

@@ -375,6 +375,26 @@ def test_flash_attention_option_keeps_the_weight_dropout_in_every_layer(build, t
                                    rtol=1e-5, atol=1e-5)
 
 
+def test_hash_dropout_masks_change_training_only(build, tiny):
+    """model.dropout_masks "hash" takes every mask from flash_attention.hash_keep: every dropout
+    of the train forward (none in inference), a chunk that the key decides and that differs
+    from threefry's masks, and the default's chunk without dropout."""
+    obs = tiny().model.fake_obs(2)
+    action, is_pad = tiny().model.fake_action(2)
+    threefry = build(tiny(dropout=0.1).model)
+    hashed = build(tiny(dropout=0.1, dropout_masks="hash").model)
+    with mock.patch.object(flash_attention, "hash_keep", wraps=flash_attention.hash_keep) as spy:
+        train = [jax.jit(lambda state, key, graphdef=hashed.graphdef: nnx.merge(graphdef, state)(
+            obs, action, is_pad, key=key, train=True))(threefry.state, jax.random.key(k))[0] for k in (3, 3, 4)]
+        n_masks = spy.call_count
+    np.testing.assert_array_equal(train[0], train[1])
+    assert not np.allclose(train[0], train[2], atol=1e-5)
+    assert n_masks > 0 and all(c.args[1] == 0.1 for c in spy.call_args_list)
+    assert not np.allclose(train[0], threefry.forward(threefry.state, obs, action, is_pad, jax.random.key(3), True)[0],
+                           atol=1e-5)
+    np.testing.assert_array_equal(hashed.forward(threefry.state, obs)[0], threefry.forward(threefry.state, obs)[0])
+
+
 def _assert_grads_close(got, want, tol):
     """Every gradient leaf within `tol` x the largest gradient entry (a leaf whose exact gradient is
     zero, like the key projection's bias under softmax, holds only rounding noise)."""
