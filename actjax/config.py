@@ -152,7 +152,8 @@ class ModelConfig:
     # "hash": flash attention's 16-operation counter hash (flash_attention.hash_keep), which XLA
     # recomputes inside each fusion that reads a mask instead of storing it: the same keep
     # probability, other masks. On the 2-core CPU the small sim configs' train step costs about
-    # what it does without dropout (bench/RESULTS.md).
+    # what it does without dropout (bench/RESULTS.md); trained both ways (Soft Bottle act_tau, 3
+    # seeds, docs/results/hash-masks-2026-12-24/), "hash" cost no success.
     dropout_masks: DropoutMasks = "threefry"
 
     @staticmethod
