@@ -47,8 +47,9 @@ the first three give the same masks, so the same loss:
                     same keep probability, other masks (like flash's)
   no_dropout        dropout off: what dropout costs at most (another loss)
 MFU = model FLOPs / pipelined step time / the card's dense peak (`card_peaks`; float32 against both
-its non-tensor and its TF32 peak). Model FLOPs are the baseline's (of the variant itself when no
-baseline ran) two ways: XLA's cost analysis of the compiled step (`mfu_*`, counts elementwise ops
+its non-tensor and its TF32 peak). Model FLOPs are those of the model the variant trains (`model_of`:
+the baseline's, or lerobot_arch's for lerobot_arch+flash; the variant's own when that did not run
+in the process) two ways: XLA's cost analysis of the compiled step (`mfu_*`, counts elementwise ops
 and converts too) and the dots/convs of the traced step (`mfu_matmul_*`, `matmul_flops`). A variant that fails
 to trace or compile (e.g. cuDNN refusing a shape) is recorded with its error and the run goes on.
 Writes one JSON line per variant to --out as soon as it is measured.
