@@ -9,6 +9,9 @@ Implementations (each timed as jit(grad) of sum(attention(q, k, v) * w), median 
   cudnn         jax.nn.dot_product_attention(implementation="cudnn"): no dropout; bf16, unmasked
   pallas        actjax.model.flash_attention with dropout 0.1 (its hash masks)
   pallas_nodrop the same kernels without dropout
+  pallas@R,I,W,S the pallas row with another tiling (flash_attention.Tiling: rows per program,
+                rows per loop step, Triton warps, pipeline stages), one per --tilings entry:
+    python bench/attention_kernels.py --shapes encoder --impls pallas --tilings 64,64,4,2 128,64,8,2
 Shapes (batch 16, 8 heads of 64): encoder self-attention over 902 tokens (3 cameras of 15×20
 features + latent + state), decoder cross-attention (100 queries on 902), decoder
 self-attention (100), CVAE encoder self-attention (102 tokens, padded actions masked).
@@ -20,6 +23,7 @@ float32 (`err`: the largest over dq, dk, dv of max |difference| / max |reference
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 import types
@@ -44,7 +48,7 @@ SHAPES = {  # name: (Lq, Lk, masked)
 }
 
 
-def implementations(dtype):
+def implementations(dtype, tilings=()):
     xla_self = types.SimpleNamespace(dropout_rate=RATE)
 
     def xla(q, k, v, mask, key):
@@ -62,8 +66,13 @@ def implementations(dtype):
     def pallas_nodrop(q, k, v, mask, key):
         return fa.attention(q, k, v, mask)
 
+    def tiled(tiling):
+        return lambda q, k, v, mask, key: fa.attention(q, k, v, mask, rate=RATE, seed=fa.seed_words(key),
+                                                      tiling=tiling)
+
     return {"xla": xla, "xla_nodrop": xla_nodrop, "cudnn": cudnn, "pallas": pallas,
-            "pallas_nodrop": pallas_nodrop}
+            "pallas_nodrop": pallas_nodrop,
+            **{f"pallas@{','.join(map(str, t))}": tiled(t) for t in tilings}}
 
 
 def reference(rate: float, dtype=jnp.float32):
@@ -101,15 +110,43 @@ def relative_errors(got, want) -> list[float]:
     return [float(jnp.abs(g.astype(jnp.float32) - r).max() / jnp.abs(r).max()) for g, r in zip(got, want, strict=True)]
 
 
-def errors(name: str, fn, call, dtype) -> dict:
-    """The pallas row's errors against float32 (and, with dropout, XLA's in `dtype` beside them)."""
-    rate = RATE if name == "pallas" else 0.0
-    want = loss_and_grads(reference(rate))(*call)
+def errors(name: str, fn, call, dtype, cache: dict) -> dict:
+    """The pallas row's errors against float32 (and, with dropout, XLA's in `dtype` beside them);
+    `cache` keeps the references of this call's inputs for the next row."""
+    rate = 0.0 if name == "pallas_nodrop" else RATE
+    if rate not in cache:
+        want = loss_and_grads(reference(rate))(*call)
+        xla = max(relative_errors(loss_and_grads(reference(rate, dtype))(*call), want)) if rate > 0.0 else None
+        cache[rate] = want, xla
+    want, xla = cache[rate]
     row = {"err_dq_dk_dv": relative_errors(fn(*call), want)}
     row["err"] = max(row["err_dq_dk_dv"])
-    if rate > 0.0:
-        row["err_xla_same_masks"] = max(relative_errors(loss_and_grads(reference(rate, dtype))(*call), want))
+    if xla is not None:
+        row["err_xla_same_masks"] = xla
     return row
+
+
+def tiling_name(impl: str) -> str:
+    """train_variants.py's name for a pallas row's tiling (pallas -> the default's)."""
+    tiling = fa.Tiling(*map(int, impl.split("@")[1].split(","))) if "@" in impl else None
+    return "tile" + "_".join(map(str, tiling or fa.Tiling()))
+
+
+def write_best(rows: list[dict], folder: Path) -> None:
+    """The fastest tiling with dropout per dtype (ms summed over the shapes timed), as
+    folder/best_tiling_<dtype>.txt holding its train_variants name; rows with an error or
+    an error above 2e-2 do not count."""
+    totals: dict[tuple[str, str], float] = {}
+    for r in rows:
+        if r["impl"] == "pallas" or r["impl"].startswith("pallas@"):
+            ok = "ms" in r and r.get("err", 1.0) < 2e-2
+            key = (r["dtype"], r["impl"])
+            totals[key] = totals.get(key, 0.0) + (r["ms"] if ok else math.inf)
+    for dtype in {d for d, _ in totals}:
+        impl, ms = min(((i, t) for (d, i), t in totals.items() if d == dtype), key=lambda it: it[1])
+        if math.isfinite(ms):
+            (folder / f"best_tiling_{dtype}.txt").write_text(tiling_name(impl) + "\n")
+            print(f"fastest {dtype} tiling: {impl} ({ms:.3f} ms) -> {tiling_name(impl)}", flush=True)
 
 
 def main() -> None:
@@ -117,17 +154,24 @@ def main() -> None:
     p.add_argument("--dtypes", nargs="+", default=["bfloat16", "float32"])
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     p.add_argument("--impls", nargs="+", default=["xla", "xla_nodrop", "cudnn", "pallas", "pallas_nodrop"])
+    p.add_argument("--tilings", nargs="*", default=[], metavar="R,I,W,S",
+                   help="also time the pallas row with these tilings (adds pallas@R,I,W,S impls)")
+    p.add_argument("--best", type=Path, metavar="DIR",
+                   help="write the fastest tiling with dropout per dtype to DIR/best_tiling_<dtype>.txt")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--out", type=Path, default=Path("bench/results/attention_kernels.jsonl"))
     args = p.parse_args()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     print(f"{machine()}, jax {jax.__version__}, batch {args.batch}, 8 heads of 64, dropout {RATE}", flush=True)
-    print(f"{'shape':8s} {'dtype':9s} {'impl':14s} {'compile s':>9s} {'ms fwd+bwd':>10s} {'err':>9s} {'xla err':>9s}",
+    print(f"{'shape':8s} {'dtype':9s} {'impl':18s} {'compile s':>9s} {'ms fwd+bwd':>10s} {'err':>9s} {'xla err':>9s}",
           flush=True)
+    rows = []
     for dtype in args.dtypes:
         dt = jnp.dtype(dtype)
-        impls = implementations(dt)
+        tilings = [fa.Tiling(*map(int, t.split(","))) for t in args.tilings]
+        impls = implementations(dt, tilings)
+        names = args.impls + [n for n in impls if n.startswith("pallas@")]
         for shape in args.shapes:
             lq, lk, masked = SHAPES[shape]
             ks = jax.random.split(jax.random.key(0), 6)
@@ -138,7 +182,8 @@ def main() -> None:
             mask = (jnp.arange(lk)[None, :] < jax.random.randint(ks[4], (args.batch, 1), 2, lk + 1)) if masked else None
             key = ks[5]
             call = (q, k, v, mask, key, w)
-            for name in args.impls:
+            references: dict = {}
+            for name in names:
                 row = {"machine": machine(), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
                        "shape": shape, "lq": lq, "lk": lk, "masked": masked, "batch": args.batch,
                        "dtype": dtype, "impl": name}
@@ -151,14 +196,18 @@ def main() -> None:
                     row["compile_s"] = round(time.perf_counter() - t0, 2)
                     row["ms"] = round(time_call(fn, call, args.steps), 3)
                     if name.startswith("pallas"):
-                        row.update(errors(name, fn, call, dt))
+                        row.update(errors(name, fn, call, dt, references))
                 except Exception as e:  # one failing kernel must not cost the call the others
                     row["error"] = f"{type(e).__name__}: {e}"[:1500]
-                print(f"{shape:8s} {dtype:9s} {name:14s} {row.get('compile_s', float('nan')):9.1f} "
+                print(f"{shape:8s} {dtype:9s} {name:18s} {row.get('compile_s', float('nan')):9.1f} "
                       f"{row.get('ms', float('nan')):10.3f} {row.get('err', float('nan')):9.2e} "
                       f"{row.get('err_xla_same_masks', float('nan')):9.2e} "
                       f"{row.get('error', '')[:200]}", flush=True)
                 append_row(args.out, row)
+                rows.append(row)
+    if args.best:
+        args.best.mkdir(parents=True, exist_ok=True)
+        write_best(rows, args.best)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,10 @@
 #   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
 #                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]
 #   variants32:V[,V..] the same in float32 (bf16_params is bf16 only)
+#   tiles           flash attention's kernels cut other ways (flash_attention.Tiling) at the encoder's
+#                   shape, both dtypes (bench/attention_kernels.py --tilings); the fastest per dtype
+#                   goes to $OUT/best_tiling_<dtype>.txt, and a later variants part's "tilebest"
+#                   becomes it (variants32:lerobot_arch+flash+tilebest) [~2 s a tiling and dtype]
 #   nhwc32:V[,V..]  the same in float32 with XLA_FLAGS=--xla_gpu_force_conv_nhwc=true (XLA's
 #                   float32 convolutions are NCHW by default)
 #   lerobot:B[,B..] LeRobot's train step at these batches only, fp32/bf16 [~20 s a case]
@@ -66,7 +70,7 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/results/gpu}
 mkdir -p "$OUT"
-[ $# -gt 0 ] || { sed -n 2,49p "$0"; exit 2; }
+[ $# -gt 0 ] || { sed -n '2,/^# Needs two/p' "$0"; exit 2; }
 parts=() study_args=() study_out=""
 while [ $# -gt 0 ]; do  # `study` takes every argument after it
   if [ "$1" = study ]; then shift; study_args=("$@"); parts+=(study); break; fi
@@ -74,8 +78,8 @@ while [ $# -gt 0 ]; do  # `study` takes every argument after it
 done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | study) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, study ARGS)"; exit 2 ;;
+  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | tiles | study) ;;
+  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, tiles, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -116,6 +120,15 @@ lerobot_batches() {  # lerobot_batches ":B,B" (or ""): LeRobot's train step, fp3
   done
 }
 
+# tiling sweep of the `tiles` part: rows per program, rows per loop step, warps, stages
+TILINGS="64,64,4,2 64,64,4,3 64,64,8,2 64,32,4,2 64,32,4,3 64,128,8,2 32,64,4,2 32,32,4,2
+  128,64,8,2 128,64,8,3 128,64,4,2 128,32,8,2 128,32,4,3 128,128,8,2 64,64,2,2 128,64,8,1"
+best_tiling() {  # best_tiling DTYPE "V,V": the variants, tilebest -> the tiles part's fastest for DTYPE
+  local best=tile64_64_4_2
+  [ -f "$OUT/best_tiling_$1.txt" ] && best=$(cat "$OUT/best_tiling_$1.txt")
+  echo "$2" | tr , " " | sed "s/tilebest/$best/g"
+}
+
 for part in "${parts[@]}"; do
   case $part in
   latency)
@@ -145,7 +158,10 @@ for part in "${parts[@]}"; do
     done ;;
   variants:*)
     step "${VARIANTS_LIMIT_S:-270}" train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 \
-      --variants $(echo "${part#variants:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;
+      --variants $(best_tiling bfloat16 "${part#variants:}") --out "$OUT/train_variants.jsonl" ;;
+  tiles)
+    step 240 attention_kernels.log python3 bench/attention_kernels.py --shapes encoder --impls pallas \
+      --tilings $TILINGS --best "$OUT" --out "$OUT/attention_kernels.jsonl" ;;
   runs:*)
     step 540 train_runs.log python3 bench/train_throughput.py --configs foam_stop_act_o_tau \
       --batch-sizes 32 --dtypes float32 --runs $(echo "${part#runs:}" | tr , " ") \
@@ -158,8 +174,8 @@ for part in "${parts[@]}"; do
     XLA_FLAGS=--xla_gpu_force_conv_nhwc=true step 270 train_variants.log python3 bench/train_variants.py \
       --batch 16 --dtype float32 --variants $(echo "${part#nhwc32:}" | tr , " ") --out "$OUT/train_variants_nhwc.jsonl" ;;
   variants32:*)
-    step 270 train_variants.log python3 bench/train_variants.py --batch 16 --dtype float32 \
-      --variants $(echo "${part#variants32:}" | tr , " ") --out "$OUT/train_variants.jsonl" ;;
+    step "${VARIANTS_LIMIT_S:-270}" train_variants.log python3 bench/train_variants.py --batch 16 --dtype float32 \
+      --variants $(best_tiling float32 "${part#variants32:}") --out "$OUT/train_variants.jsonl" ;;
   perf21)
     lerobot_batches :16
     step 300 train_variants.log python3 bench/train_variants.py --batch 16 --dtype bfloat16 --variants \

@@ -33,6 +33,10 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
                     the original ACT's effective depth), where the paper config runs 7. Another
                     model, not a speed-up: the like-for-like row beside reference_lerobot.py;
                     its MFU counts its own FLOPs
+  tileR_I_W_S       flash attention's kernels cut another way (flash_attention.Tiling(R, I, W, S):
+                    rows per program, rows per loop step, Triton warps, stages), for both dtypes;
+                    with flash, e.g. lerobot_arch+flash+tile128_64_8_2. The same sums in
+                    another order
   rbg               dropout bits from XLA's RngBitGenerator (`jax_default_prng_impl=rbg`)
                     instead of threefry
 Dropout on the CPU (the small sim configs: --config foam_stop_act_o_tau --batch 32 --dtype float32);
@@ -77,7 +81,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import append_row, build_step, machine  # noqa: E402
 
 from actjax import train_state  # noqa: E402
-from actjax.model import dropout, resnet, transformer  # noqa: E402
+from actjax.model import dropout, flash_attention, resnet, transformer  # noqa: E402
 
 # Dense (no sparsity) peaks in TFLOP/s from NVIDIA's data sheets: bf16 tensor cores, TF32 tensor
 # cores (what XLA uses for float32 dots and convs on these cards by default) and float32 without
@@ -273,19 +277,33 @@ VARIANTS = {
 }
 
 
+def variant(part: str) -> Variant:
+    """VARIANTS[part], or the flash tiling that `tileR_I_W_S` names (KeyError if neither)."""
+    if part.startswith("tile") and part not in VARIANTS:
+        try:
+            tiling = flash_attention.Tiling(*map(int, part.removeprefix("tile").split("_")))
+        except (TypeError, ValueError):
+            raise KeyError(part) from None
+        return Variant(lambda: mock.patch.dict(flash_attention.TILINGS, dict.fromkeys(flash_attention.TILINGS, tiling)),
+                       True)
+    return VARIANTS[part]
+
+
 def check_variant(name: str, dtype: str) -> str | None:
     """Why `name` (parts joined by +) cannot run in `dtype`, or None."""
     for part in name.split("+"):
-        if part not in VARIANTS:
-            return f"unknown variant {part!r}; choose from {', '.join(VARIANTS)}"
-        if dtype not in VARIANTS[part].dtypes:
-            return f"variant {part!r} needs --dtype {' or '.join(VARIANTS[part].dtypes)}"
+        try:
+            variant(part)
+        except KeyError:
+            return f"unknown variant {part!r}; choose from {', '.join(VARIANTS)}, tileR_I_W_S"
+        if dtype not in variant(part).dtypes:
+            return f"variant {part!r} needs --dtype {' or '.join(variant(part).dtypes)}"
     return None
 
 
 def build_variant(name: str, config: str, batch: int, dtype: str):
     """(compiled step, key, state, batch, compile seconds, dot/conv FLOPs) for variant `name`."""
-    parts = [VARIANTS[p] for p in name.split("+")]
+    parts = [variant(p) for p in name.split("+")]
     with contextlib.ExitStack() as stack:
         for v in parts:
             stack.enter_context(v.patch())
@@ -326,7 +344,7 @@ def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> 
     if not np.isfinite(loss):
         raise FloatingPointError(f"{name}: non-finite loss {loss}")
     ms = 1e3 * float(np.median(times))
-    return {"variant": name, "exact": all(VARIANTS[p].exact for p in name.split("+")),
+    return {"variant": name, "exact": all(variant(p).exact for p in name.split("+")),
             "machine": machine(), "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__,
             "config": config, "batch": batch, "dtype": dtype,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "compile_s": round(compile_s, 1),
@@ -337,10 +355,10 @@ def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> 
             "first_loss": first["loss"], "first_grad_norm": first["grad_norm"], "loss": loss}
 
 
-def model_of(variant: str) -> str:
-    """The variant that defines `variant`'s model: its parts that change the model (own_flops),
+def model_of(name: str) -> str:
+    """The variant that defines `name`'s model: its parts that change the model (own_flops),
     else the baseline (lerobot_arch+flash -> lerobot_arch, flash -> baseline)."""
-    return "+".join(p for p in variant.split("+") if VARIANTS[p].own_flops) or "baseline"
+    return "+".join(p for p in name.split("+") if variant(p).own_flops) or "baseline"
 
 
 def add_mfu(row: dict, measured: dict[str, dict]) -> dict:

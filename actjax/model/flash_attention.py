@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,26 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-BLOCK = 64  # query and key rows per tile; Triton tiles are powers of two, 902 tokens pad to 960
+
+class Tiling(NamedTuple):
+    """How the kernels cut the work. `rows`: query rows (forward, dq) or key rows (dkdv) per
+    program; `inner`: rows per step of the loop over the other sequence; both powers of two,
+    and sequences pad to the larger. `warps`, `stages`: Triton's num_warps and num_stages."""
+
+    rows: int = 64
+    inner: int = 64
+    warps: int = 4
+    stages: int = 2
+
+
+# Measured per dtype on an H200 (bench/attention_kernels.py --tilings, bench/RESULTS.md).
+TILINGS = {jnp.dtype(jnp.bfloat16): Tiling(), jnp.dtype(jnp.float32): Tiling()}
+
+
+def default_tiling(dtype) -> Tiling:
+    return TILINGS.get(jnp.dtype(dtype), Tiling())
+
+
 _LOG2E = math.log2(math.e)  # the kernels use exp2: e^x = 2^(x log2 e)
 _MASKED = -0.7 * float(np.finfo(np.float32).max)  # finite, so a masked max still subtracts cleanly
 _M1, _M2 = np.uint32(0x7FEB352D), np.uint32(0x846CA68B)  # lowbias32's multipliers (Wellons 2018)
@@ -131,7 +151,7 @@ def _scores(q, k, valid, scale):
 
 
 def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
-                    scale, rate, lq, lk):
+                    scale, rate, lq, lk, inner):
     i = pl.program_id(0)
     bq, d = q_ref.shape
     q = q_ref[...]
@@ -140,14 +160,14 @@ def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
 
     def body(j, carry):
         o, m, norm = carry
-        cols = pl.ds(j * BLOCK, BLOCK)
+        cols = pl.ds(j * inner, inner)
         k, v = k_ref[cols, :], v_ref[cols, :]
         s = _scores(q, k, valid_ref[cols] > 0, scale)
         m_new = jnp.maximum(m, s.max(axis=-1))
         correction = jnp.exp2(m - m_new)
         p = jnp.exp2(s - m_new[:, None])
         norm = norm * correction + p.sum(axis=-1)  # the normaliser sums the undropped weights
-        keep = _tile_keep(seed0, seed1, row0, j * BLOCK + jnp.arange(BLOCK), rate)
+        keep = _tile_keep(seed0, seed1, row0, j * inner + jnp.arange(inner), rate)
         if keep is not None:
             p = jnp.where(keep, p, 0.0)
         o = o * correction[:, None] + plgpu.dot(p.astype(v.dtype), v)
@@ -155,7 +175,7 @@ def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
 
     init = (jnp.zeros((bq, d), jnp.float32), jnp.full((bq,), -jnp.inf, jnp.float32),
             jnp.zeros((bq,), jnp.float32))
-    o, m, norm = jax.lax.fori_loop(0, k_ref.shape[0] // BLOCK, body, init)
+    o, m, norm = jax.lax.fori_loop(0, k_ref.shape[0] // inner, body, init)
     o_ref[...] = (o * (1.0 / ((1.0 - rate) * norm))[:, None]).astype(o_ref.dtype)
     lse_ref[...] = m + jnp.log2(norm)
 
@@ -173,7 +193,7 @@ def _grad_terms(q, k, v, do, lse, delta, valid, keep, scale, rate):
 
 
 def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
-                 scale, rate, lq, lk):
+                 scale, rate, lq, lk, inner):
     j = pl.program_id(0)
     bk, d = k_ref.shape
     k, v = k_ref[...], v_ref[...]
@@ -183,22 +203,22 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
 
     def body(i, carry):
         dk, dv = carry
-        rows = pl.ds(i * BLOCK, BLOCK)
+        rows = pl.ds(i * inner, inner)
         q, do = q_ref[rows, :], do_ref[rows, :]
-        keep = _tile_keep(seed0, seed1, _row_counters(head, lk, i * BLOCK + jnp.arange(BLOCK)), cols, rate)
+        keep = _tile_keep(seed0, seed1, _row_counters(head, lk, i * inner + jnp.arange(inner)), cols, rate)
         p_dropped, ds = _grad_terms(q, k, v, do, lse_ref[rows], delta_ref[rows], valid, keep, scale, rate)
         dv = dv + plgpu.dot(p_dropped.astype(do.dtype).T, do)
         dk = dk + plgpu.dot(ds.astype(q.dtype).T, q)
         return dk, dv
 
     zeros = jnp.zeros((bk, d), jnp.float32)
-    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // BLOCK, body, (zeros, zeros))
+    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // inner, body, (zeros, zeros))
     dk_ref[...] = dk.astype(dk_ref.dtype)
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
 def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *,
-               scale, rate, lq, lk):
+               scale, rate, lq, lk, inner):
     i = pl.program_id(0)
     bq, d = q_ref.shape
     q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
@@ -206,21 +226,21 @@ def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_
     row0 = _row_counters(head, lk, i * bq + jnp.arange(bq))
 
     def body(j, dq):
-        cols = pl.ds(j * BLOCK, BLOCK)
+        cols = pl.ds(j * inner, inner)
         k, v = k_ref[cols, :], v_ref[cols, :]
-        keep = _tile_keep(seed0, seed1, row0, j * BLOCK + jnp.arange(BLOCK), rate)
+        keep = _tile_keep(seed0, seed1, row0, j * inner + jnp.arange(inner), rate)
         _, ds = _grad_terms(q, k, v, do, lse, delta, valid_ref[cols] > 0, keep, scale, rate)
         return dq + plgpu.dot(ds.astype(k.dtype), k)
 
-    dq = jax.lax.fori_loop(0, k_ref.shape[0] // BLOCK, body, jnp.zeros((bq, d), jnp.float32))
+    dq = jax.lax.fori_loop(0, k_ref.shape[0] // inner, body, jnp.zeros((bq, d), jnp.float32))
     dq_ref[...] = dq.astype(dq_ref.dtype)
 
 
-def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name, **static):
+def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name, tiling: Tiling, **static):
     return pl.pallas_call(
-        functools.partial(kernel, **static), grid=grid, in_specs=in_specs, out_specs=out_specs,
-        out_shape=out_shape, interpret=interpret, name=name,
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=2),
+        functools.partial(kernel, inner=tiling.inner, **static), grid=grid, in_specs=in_specs,
+        out_specs=out_specs, out_shape=out_shape, interpret=interpret, name=name,
+        compiler_params=plgpu.CompilerParams(num_warps=tiling.warps, num_stages=tiling.stages),
     )
 
 
@@ -247,32 +267,33 @@ def _valid_spec(rows: int | None, n: int):
 _SEED_SPEC = pl.BlockSpec((2,), lambda blk, b, h: (0,))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8, 9))
-def _attention(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
-    return _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8, 9, 10))
+def _attention(q, k, v, valid, seed, scale, rate, lq, lk, interpret, tiling):
+    return _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret, tiling)[0]
 
 
-def _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
+def _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret, tiling):
     b, lq_pad, h, d = q.shape
     lk_pad = k.shape[1]
     static = dict(scale=scale, rate=rate, lq=lq, lk=lk)
+    rows = tiling.rows
     o, lse = _call(
-        _forward_kernel, (lq_pad // BLOCK, b, h),
-        [_SEED_SPEC, _seq_spec(BLOCK, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
+        _forward_kernel, (lq_pad // rows, b, h),
+        [_SEED_SPEC, _seq_spec(rows, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
          _valid_spec(None, lk_pad)],
-        [_seq_spec(BLOCK, lq_pad, d), _row_spec(BLOCK, lq_pad)],
+        [_seq_spec(rows, lq_pad, d), _row_spec(rows, lq_pad)],
         [jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, lq_pad), jnp.float32)],
-        interpret, "act_attention_forward", **static,
+        interpret, "act_attention_forward", tiling, **static,
     )(seed, q, k, v, valid)
     return o, lse
 
 
-def _attention_fwd(q, k, v, valid, seed, scale, rate, lq, lk, interpret):
-    o, lse = _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret)
+def _attention_fwd(q, k, v, valid, seed, scale, rate, lq, lk, interpret, tiling):
+    o, lse = _forward(q, k, v, valid, seed, scale, rate, lq, lk, interpret, tiling)
     return o, (q, k, v, valid, seed, o, lse)
 
 
-def _attention_bwd(scale, rate, lq, lk, interpret, residuals, do):
+def _attention_bwd(scale, rate, lq, lk, interpret, tiling, residuals, do):
     q, k, v, valid, seed, o, lse = residuals
     b, lq_pad, h, d = q.shape
     lk_pad = k.shape[1]
@@ -280,21 +301,22 @@ def _attention_bwd(scale, rate, lq, lk, interpret, residuals, do):
     delta = jnp.einsum("blhd,blhd->bhl", do.astype(jnp.float32), o.astype(jnp.float32))
     do = do.astype(q.dtype)
     static = dict(scale=scale, rate=rate, lq=lq, lk=lk)
+    rows = tiling.rows
     dk, dv = _call(
-        _dkdv_kernel, (lk_pad // BLOCK, b, h),
-        [_SEED_SPEC, _seq_spec(None, lq_pad, d), _seq_spec(BLOCK, lk_pad, d), _seq_spec(BLOCK, lk_pad, d),
-         _valid_spec(BLOCK, lk_pad), _seq_spec(None, lq_pad, d), _row_spec(None, lq_pad), _row_spec(None, lq_pad)],
-        [_seq_spec(BLOCK, lk_pad, d), _seq_spec(BLOCK, lk_pad, d)],
+        _dkdv_kernel, (lk_pad // rows, b, h),
+        [_SEED_SPEC, _seq_spec(None, lq_pad, d), _seq_spec(rows, lk_pad, d), _seq_spec(rows, lk_pad, d),
+         _valid_spec(rows, lk_pad), _seq_spec(None, lq_pad, d), _row_spec(None, lq_pad), _row_spec(None, lq_pad)],
+        [_seq_spec(rows, lk_pad, d), _seq_spec(rows, lk_pad, d)],
         [jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)],
-        interpret, "act_attention_dkdv", **static,
+        interpret, "act_attention_dkdv", tiling, **static,
     )(seed, q, k, v, valid, do, lse, delta)
     dq = _call(
-        _dq_kernel, (lq_pad // BLOCK, b, h),
-        [_SEED_SPEC, _seq_spec(BLOCK, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
-         _valid_spec(None, lk_pad), _seq_spec(BLOCK, lq_pad, d), _row_spec(BLOCK, lq_pad), _row_spec(BLOCK, lq_pad)],
-        _seq_spec(BLOCK, lq_pad, d),
+        _dq_kernel, (lq_pad // rows, b, h),
+        [_SEED_SPEC, _seq_spec(rows, lq_pad, d), _seq_spec(None, lk_pad, d), _seq_spec(None, lk_pad, d),
+         _valid_spec(None, lk_pad), _seq_spec(rows, lq_pad, d), _row_spec(rows, lq_pad), _row_spec(rows, lq_pad)],
+        _seq_spec(rows, lq_pad, d),
         jax.ShapeDtypeStruct(q.shape, q.dtype),
-        interpret, "act_attention_dq", **static,
+        interpret, "act_attention_dq", tiling, **static,
     )(seed, q, k, v, valid, do, lse, delta)
     return dq, dk, dv, None, None
 
@@ -308,13 +330,13 @@ def supported(head_dim: int) -> bool:
 
 
 def attention(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | None = None,
-              interpret: bool | None = None) -> jax.Array:
+              interpret: bool | None = None, tiling: Tiling | None = None) -> jax.Array:
     """softmax(q k^T / sqrt(d)) v per head with dropout `rate` on the weights, one fused pass.
 
     q (B, Lq, H, d), k / v (B, Lk, H, d) in one dtype; key_mask (B, Lk) True = attend; seed the
     uint32[2] of `seed_words` (needed when rate > 0). Returns (B, Lq, H, d) in q's dtype.
     `interpret` runs the kernels in Pallas's interpreter (slow, any backend: tests); None = only
-    where the default backend is not a GPU.
+    where the default backend is not a GPU. `tiling` None = `default_tiling(q.dtype)`.
     """
     b, lq, h, d = q.shape
     lk = k.shape[1]
@@ -327,7 +349,11 @@ def attention(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | No
     seed = jnp.zeros((2,), jnp.uint32) if seed is None else seed.astype(jnp.uint32)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    lq_pad, lk_pad = -(-lq // BLOCK) * BLOCK, -(-lk // BLOCK) * BLOCK
+    tiling = default_tiling(q.dtype) if tiling is None else tiling
+    if not all(n >= 16 and n & (n - 1) == 0 for n in (tiling.rows, tiling.inner)):
+        raise ValueError(f"flash attention tiles need powers of two >= 16 rows, got {tiling}")
+    block = max(tiling.rows, tiling.inner)
+    lq_pad, lk_pad = -(-lq // block) * block, -(-lk // block) * block
     valid = jnp.arange(lk_pad) < lk
     valid = jnp.broadcast_to(valid, (b, lk_pad))
     if key_mask is not None:
@@ -337,5 +363,5 @@ def attention(q, k, v, key_mask=None, *, rate: float = 0.0, seed: jax.Array | No
         return jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
 
     out = _attention(pad(q, lq_pad), pad(k, lk_pad), pad(v, lk_pad), valid.astype(jnp.int32), seed,
-                     1.0 / math.sqrt(d), float(rate), lq, lk, interpret)
+                     1.0 / math.sqrt(d), float(rate), lq, lk, interpret, tiling)
     return out[:, :lq]

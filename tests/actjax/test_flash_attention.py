@@ -23,16 +23,18 @@ def _value_and_grads(f, q, k, v):
     return jax.value_and_grad(lambda q, k, v: (f(q, k, v) * w).sum(), argnums=(0, 1, 2))(q, k, v)
 
 
-@pytest.mark.parametrize("rate", [0.0, 0.3])
-def test_kernels_match_the_same_masked_dropped_softmax(rate):
-    """Lengths that are no multiple of the 64-row tiles (70 queries on 90 keys), padded keys
-    masked per batch row, dropout on: output and all three gradients are XLA's to rounding."""
+@pytest.mark.parametrize(("rate", "tiling"), [(0.0, None), (0.3, None), (0.3, fa.Tiling(32, 16, 8, 3))])
+def test_kernels_match_the_same_masked_dropped_softmax(rate, tiling):
+    """Lengths that are no multiple of the tiles (70 queries on 90 keys), padded keys masked per
+    batch row, dropout on, the default tiling or programs and loop steps of other sizes: output
+    and all three gradients are XLA's to rounding."""
     q, k, v, mask, seed = _inputs()
-    out = fa.attention(q, k, v, mask, rate=rate, seed=seed, interpret=True)
+    out = fa.attention(q, k, v, mask, rate=rate, seed=seed, interpret=True, tiling=tiling)
     ref = fa.reference(q, k, v, mask, rate=rate, seed=seed)
     np.testing.assert_allclose(out, ref, atol=2e-6)
     (lo, go), (lr, gr) = (_value_and_grads(lambda q, k, v, f=f: f(q, k, v, mask, rate=rate, seed=seed), q, k, v)
-                          for f in (lambda *a, **kw: fa.attention(*a, **kw, interpret=True), fa.reference))
+                          for f in (lambda *a, **kw: fa.attention(*a, **kw, interpret=True, tiling=tiling),
+                                    fa.reference))
     np.testing.assert_allclose(lo, lr, rtol=1e-5)
     for a, r in zip(go, gr, strict=True):
         np.testing.assert_allclose(a, r, atol=2e-5 * float(jnp.abs(r).max()))
@@ -76,3 +78,5 @@ def test_bad_calls_name_the_problem():
     q, k, v, _, _ = _inputs(masked=False)
     with pytest.raises(ValueError, match="seed"):
         fa.attention(q, k, v, rate=0.1)
+    with pytest.raises(ValueError, match="powers of two"):
+        fa.attention(q, k, v, tiling=fa.Tiling(rows=48))
