@@ -301,8 +301,10 @@ def check_variant(name: str, dtype: str) -> str | None:
     return None
 
 
-def build_variant(name: str, config: str, batch: int, dtype: str):
-    """(compiled step, key, state, batch, compile seconds, dot/conv FLOPs) for variant `name`."""
+@contextlib.contextmanager
+def variant_step(name: str, config: str, batch: int, dtype: str):
+    """(step function, key, state, batch) of variant `name`, its patches active until exit (trace
+    and compile inside)."""
     parts = [variant(p) for p in name.split("+")]
     with contextlib.ExitStack() as stack:
         for v in parts:
@@ -310,17 +312,31 @@ def build_variant(name: str, config: str, batch: int, dtype: str):
         train_state.compiled_steps.cache_clear()  # a fresh trace under the patched code
         model = {k: x for v in parts for k, x in v.model.items()}
         train = {k: x for v in parts for k, x in v.train.items()}
-        step_fn, key, state, data = build_step(config, batch, dtype, model, train)
+        yield build_step(config, batch, dtype, model, train)
+
+
+def _dot_flops(traced) -> int | None:
+    try:
+        return matmul_flops(traced.jaxpr.jaxpr)
+    except Exception as e:  # a jaxpr this walker does not know costs the figure, not the run
+        print(f"(no dot/conv FLOP count: {type(e).__name__}: {e})", flush=True)
+        return None
+
+
+def traced_dot_flops(name: str, config: str, batch: int, dtype: str) -> int | None:
+    """The dots and convolutions of variant `name`'s step, traced only (seconds, no compile)."""
+    with variant_step(name, config, batch, dtype) as (step_fn, key, state, data):
+        return _dot_flops(step_fn.trace(key, state, data))
+
+
+def build_variant(name: str, config: str, batch: int, dtype: str):
+    """(compiled step, key, state, batch, compile seconds, dot/conv FLOPs) for variant `name`."""
+    with variant_step(name, config, batch, dtype) as (step_fn, key, state, data):
         t0 = time.perf_counter()
         traced = step_fn.trace(key, state, data)
         step = traced.lower().compile()
         compile_s = time.perf_counter() - t0
-    try:
-        dot_flops = matmul_flops(traced.jaxpr.jaxpr)
-    except Exception as e:  # a jaxpr this walker does not know costs the figure, not the run
-        print(f"(no dot/conv FLOP count: {type(e).__name__}: {e})", flush=True)
-        dot_flops = None
-    return step, key, state, data, compile_s, dot_flops
+    return step, key, state, data, compile_s, _dot_flops(traced)
 
 
 def time_variant(name: str, config: str, batch: int, dtype: str, steps: int) -> dict:
@@ -361,15 +377,20 @@ def model_of(name: str) -> str:
     return "+".join(p for p in name.split("+") if variant(p).own_flops) or "baseline"
 
 
-def add_mfu(row: dict, measured: dict[str, dict]) -> dict:
-    """`row` with MFU from its model's FLOPs, those of `model_of` its variant where that ran in
-    this process (a variant's own program may count more, e.g. s2d_conv1's zero taps, or less,
-    e.g. a fused attention whose dots XLA and the jaxpr walker cannot see into), else its own."""
-    ref = measured.get(model_of(row["variant"]), row)
+def add_mfu(row: dict, measured: dict[str, dict], traced: dict[str, int | None]) -> dict:
+    """`row` with MFU from its model's FLOPs, those of `model_of` its variant (a variant's own
+    program may count more, e.g. s2d_conv1's zero taps, or less, e.g. a fused attention whose dots
+    XLA and the jaxpr walker cannot see into): both counts where that variant ran in this process,
+    else the dots/convs of its trace in `traced` (XLA's count needs a compile: None)."""
+    model = model_of(row["variant"])
+    if model in measured or model not in traced:
+        ref = measured.get(model, row)
+        hlo, dots, source = ref["hlo_flops"], ref["matmul_flops"], ref["variant"]
+    else:
+        hlo, dots, source = None, traced[model], f"{model} (traced)"
     s, dtype, kind = row["ms_per_step_pipelined"] / 1e3, row["dtype"], row["device_kind"]
-    return {**row, "model_flops": ref["hlo_flops"], "model_matmul_flops": ref["matmul_flops"],
-            "model_flops_from": ref["variant"], **mfu(ref["hlo_flops"], s, dtype, kind),
-            **mfu(ref["matmul_flops"], s, dtype, kind, tag="_matmul")}
+    return {**row, "model_flops": hlo, "model_matmul_flops": dots, "model_flops_from": source,
+            **mfu(hlo, s, dtype, kind), **mfu(dots, s, dtype, kind, tag="_matmul")}
 
 
 def main() -> None:
@@ -391,6 +412,7 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     base_ms = None
     measured: dict[str, dict] = {}
+    traced: dict[str, int | None] = {}  # dot/conv FLOPs of models that did not run here
     for v in args.variants:
         try:
             r = time_variant(v, args.config, args.batch, args.dtype, args.steps)
@@ -401,15 +423,19 @@ def main() -> None:
             print(f"{v:40s} FAILED: {r['error'][:300]}", flush=True)
         else:
             measured[v] = r
-            r = add_mfu(r, measured)
+            model = model_of(v)
+            if model not in measured and model not in traced:
+                traced[model] = traced_dot_flops(model, args.config, args.batch, args.dtype)
+            r = add_mfu(r, measured, traced)
             base_ms = base_ms or r["ms_per_step_pipelined"]
             share = r.get("mfu_bfloat16") or r.get("mfu_tf32")
             share_mm = r.get("mfu_matmul_bfloat16") or r.get("mfu_matmul_tf32")
             print(f"{v:40s} compile {r['compile_s']:6.1f} s  {r['ms_per_step']:7.2f} ms/step (p90 "
                   f"{r['ms_p90']:.2f}, pipelined {r['ms_per_step_pipelined']:.2f})  {r['samples_per_s']:7.1f} "
                   f"samples/s  x{base_ms / r['ms_per_step_pipelined']:.2f} vs first  "
-                  f"{r['tflop_per_s'] or float('nan'):.0f} TFLOP/s  MFU {share or float('nan'):.1%} "
-                  f"(dots/convs only {share_mm or float('nan'):.1%})  "
+                  f"{r['tflop_per_s_matmul'] or float('nan'):.0f} TFLOP/s  MFU {share_mm or float('nan'):.1%} "
+                  f"(dots/convs of {r['model_flops_from']}; XLA's cost analysis, blind to cuDNN's convs: "
+                  f"{share or float('nan'):.1%})  "
                   f"first loss {r['first_loss']:.5f} grad norm {r['first_grad_norm']:.5f}", flush=True)
         append_row(args.out, r)
 
