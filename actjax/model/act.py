@@ -171,8 +171,12 @@ class ACT(nnx.Module):
             memory = self.encoder(tokens, pos, None, dropout_keys)
 
         with jax.named_scope("decoder"):
-            query_pos = jnp.broadcast_to(self.decoder_pos_embed.embedding[...][None], (b, c.chunk, c.hidden_dim))
-            queries = jnp.zeros((b, c.chunk, c.hidden_dim), jnp.float32)
+            query_pos = self.decoder_pos_embed.embedding[...][None]
+            if dropout_keys is None:  # one zero query for all: DecoderLayer folds its self-attention
+                queries = jnp.zeros((1, 1, c.hidden_dim), jnp.float32)
+            else:
+                query_pos = jnp.broadcast_to(query_pos, (b, c.chunk, c.hidden_dim))
+                queries = jnp.zeros((b, c.chunk, c.hidden_dim), jnp.float32)
             n_effective = 1 if c.decoder_output == "first" else c.n_decoder_layers
             hidden = self.decoder(queries, memory, query_pos, pos, n_effective, dropout_keys)
             pred = self.action_head(hidden).astype(jnp.float32)

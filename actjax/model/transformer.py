@@ -77,19 +77,29 @@ class MultiHeadAttention(nnx.Module):
         self.kernel = kernel
 
     def __call__(self, q, k, v, mask=None, keys: Keys | None = None):
-        """q (B, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend."""
-        b, lq, d = q.shape
-        h = self.n_heads
+        """q (B or 1, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend. Queries of batch 1 are
+        shared by the batch: projected once, then broadcast."""
+        b, lk, d = k.shape
+        lq, h = q.shape[1], self.n_heads
 
         def heads(x):
-            return x.reshape(b, x.shape[1], h, d // h)
+            return x.reshape(x.shape[0], x.shape[1], h, d // h)
 
         # both attention products in the compute dtype (f32 accumulation); projections may
         # return f32 on CPU (see actjax.model.precision)
         cd = self.q_proj.dtype or jnp.float32
         q, k, v = (heads(p(x)).astype(cd) for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
+        q = jnp.broadcast_to(q, (b, *q.shape[1:]))
         attend = {"xla": self.attend, "flash": self.attend_flash, "cudnn": self.attend_fused}[self.kernel]
         return self.out_proj(attend(q, k, v, mask, keys).reshape(b, lq, d))
+
+    def of_uniform_values(self, x):
+        """What any queries get from keys that all carry the same input `x` (..., D), without
+        dropout on the weights: the weights sum to one, so it is the projected value itself,
+        whatever the queries and keys (the first decoder layer's self-attention over ACT's zero
+        queries, at inference)."""
+        cd = self.q_proj.dtype or jnp.float32
+        return self.out_proj(self.v_proj(x).astype(cd))
 
     def attend(self, q, k, v, mask, keys: Keys | None):
         """softmax(q k^T / sqrt(d_head)) v per head, dropout on the weights: (B, L, H, d_head) in and out."""
@@ -186,12 +196,22 @@ class DecoderLayer(nnx.Module):
         hidden = dropout(jax.nn.relu(self.linear1(x)), self.dropout_rate, keys)
         return self.linear2(hidden)
 
+    def _self_attention(self, x, query_pos, keys):
+        if x.shape[:2] == (1, 1) and keys is None:  # one input for every query (see __call__)
+            return self.self_attn.of_uniform_values(x)
+        qk = _with_pos(x, query_pos)
+        return self.self_attn(qk, qk, x, None, keys)
+
     def __call__(self, x, memory, query_pos, memory_pos, keys: Keys | None = None):
+        """x (B, Lq, D) or, without dropout (`keys` None), (1, 1, D): the same input at every
+        query and batch element, as ACT's zero queries are in the first layer at inference. Then
+        the self-attention attends over equal values and is their projection: computed once
+        instead of per query and batch element (≈ a fifth of a state-only chunk's FLOPs), the
+        same function to rounding. query_pos (B or 1, Lq, D)."""
         r = self.dropout_rate
         if self.pre_norm:
             y = self.norm1(x)
-            qk = _with_pos(y, query_pos)
-            x = x + dropout(self.self_attn(qk, qk, y, None, keys), r, keys)
+            x = x + dropout(self._self_attention(y, query_pos, keys), r, keys)
             y = self.norm2(x)
             x = x + dropout(
                 self.multihead_attn(_with_pos(y, query_pos), _with_pos(memory, memory_pos), memory, None, keys),
@@ -199,8 +219,7 @@ class DecoderLayer(nnx.Module):
             )
             x = x + dropout(self._ff(self.norm3(x), keys), r, keys)
             return x
-        qk = _with_pos(x, query_pos)
-        x = self.norm1(x + dropout(self.self_attn(qk, qk, x, None, keys), r, keys))
+        x = self.norm1(x + dropout(self._self_attention(x, query_pos, keys), r, keys))
         cross = self.multihead_attn(_with_pos(x, query_pos), _with_pos(memory, memory_pos), memory, None, keys)
         x = self.norm2(x + dropout(cross, r, keys))
         x = self.norm3(x + dropout(self._ff(x, keys), r, keys))

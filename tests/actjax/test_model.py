@@ -207,6 +207,30 @@ def test_decoder_output_first_ignores_later_layers(build, tiny):
         assert (not np.allclose(a, b, atol=1e-6)) == affected, mode
 
 
+@pytest.mark.parametrize("pre_norm", [False, True])
+def test_decoder_computes_the_zero_queries_self_attention_once_at_inference(pre_norm):
+    """At inference the decoder takes ACT's zero queries as one (1, 1, D) row: its first
+    self-attention, over equal values, is then their projection (no attention weights). The
+    chunk is the one the full (B, Lq, D) zero queries give, to rounding; random biases, so the
+    shortcut cannot pass by every value being zero."""
+    b, lq, lk, d = 3, 10, 5, 32
+    decoder = transformer.Decoder(2, d, 64, 4, 0.1, pre_norm, None, nnx.Rngs(0))
+    graph, params = nnx.split(decoder)
+    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(x.size), x.shape), params)
+    decoder = nnx.merge(graph, params)
+    ks = jax.random.split(KEY, 3)
+    memory = jax.random.normal(ks[0], (b, lk, d))
+    memory_pos = jax.random.normal(ks[1], (1, lk, d))
+    query_pos = jax.random.normal(ks[2], (1, lq, d))
+    full = decoder(jnp.zeros((b, lq, d)), memory, jnp.broadcast_to(query_pos, (b, lq, d)), memory_pos, 2)
+    with mock.patch.object(transformer.MultiHeadAttention, "of_uniform_values", autospec=True,
+                           side_effect=transformer.MultiHeadAttention.of_uniform_values) as spy:
+        folded = decoder(jnp.zeros((1, 1, d)), memory, query_pos, memory_pos, 2)
+    assert spy.call_count == 1  # the first layer only: the second sees per-query inputs
+    assert folded.shape == (b, lq, d)
+    np.testing.assert_allclose(folded, full, atol=1e-5)
+
+
 def test_dropout_and_latent_sampling_follow_the_key(build, tiny):
     cfg = tiny().model
     built = build(cfg)
