@@ -57,20 +57,25 @@ class Args:
     """Memory floor vs measured latency of the state-only paper-config chunk."""
 
     config: str = "aloha_solo_act_o_tau"
-    # 1: one pinned core, XLA single-threaded; 2: cores 0,1 and XLA's thread pool.
+    """Registered config whose state-only chunk is timed."""
     threads: Literal[1, 2] = 2
+    """1: one pinned core, XLA single-threaded; 2: cores 0,1 and XLA's thread pool."""
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    # Weight storages to time (actjax.model.precision.store_weights); the first is the reference.
+    """The Policy's compute dtype."""
     storages: tuple[Literal["float32", "bfloat16", "int8"], ...] = ("float32", "bfloat16", "int8")
+    """Weight storages to time (actjax.model.precision.store_weights); the first is the reference."""
     runs: int = 50
+    """Timed chunks per storage."""
     warmup: int = 5
-    # Extra XLA flags (space-separated), e.g. --xla_cpu_experimental_onednn_fusion_type=dot.
+    """Untimed chunks before them."""
     xla_flags: str = ""
-    # Bytes per copy buffer for the DRAM figure (two buffers; far above any LLC).
+    """Extra XLA flags (space-separated), e.g. --xla_cpu_experimental_onednn_fusion_type=dot."""
     dram_bytes: int = 512 << 20
-    # Timings per bandwidth figure (the best counts).
+    """Bytes per copy buffer for the DRAM figure (two buffers; far above any LLC)."""
     copy_repeats: int = 20
+    """Timings per bandwidth figure (the best counts)."""
     out: str = "bench/results/cpu_floor.json"
+    """JSON file of the rows and bandwidths."""
 
 
 def last_level_cache() -> tuple[int, str]:
