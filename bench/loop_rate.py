@@ -35,8 +35,8 @@ class Args:
     # SCHED_FIFO priority for the loop thread and the emulator (needs CAP_SYS_NICE); the real
     # servos answer on their own hardware, a real-time emulator keeps host load out of their replies
     rt_priority: int | None = None
-    json: Path | None = None
-    plot: Path | None = None
+    json: Path | None = None  # write the summary figures to this JSON file
+    plot: Path | None = None  # PNG: period error over the run and its histogram
 
 
 def loadavg() -> str:
