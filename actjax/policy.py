@@ -155,11 +155,17 @@ class Policy:
         warmup_batch: int | None = 1,
         compute_dtype: InferenceDtype = "config",
         step: int | None = None,
+        freeze: bool = False,
     ):
         """`compute_dtype`: "config" runs in the checkpoint's dtype; "auto" in this CPU's faster one
         (actjax.model.precision.inference_dtype); "float32" / "bfloat16" as named. `step`: the
         checkpoint step the params were read from (Policy.load sets it), None for params from
-        elsewhere."""
+        elsewhere. `freeze`: `infer_chunk` runs a program with the weights compiled in as
+        constants (torch's "freezing"), so XLA evaluates what depends on the weights alone (the
+        decoder's first layer up to its cross-attention queries) once at compile time and may lay
+        the weights out for its kernels: ≈ 10 % off the CPU chunk (bench/RESULTS.md), for a second
+        copy of the weights inside the program. `params` and `controller()` are unchanged; a later
+        change to `params` does not reach a frozen `infer_chunk`."""
         dtype = inference_dtype(compute_dtype, config.model.compute_dtype)
         if dtype != config.model.compute_dtype:
             config = dataclasses.replace(config, model=dataclasses.replace(config.model, compute_dtype=dtype))
@@ -176,7 +182,13 @@ class Policy:
         # A pure dict, not nnx.State: it flattens in C++ at every call (actjax.train_state).
         self.params: dict = jax.device_put(nnx.to_pure_dict(cast_for_inference(state, config.model)))
         self.chunk_fn = make_chunk_fn(config, self.graphdef, norm_stats)
-        self._infer = jax.jit(self.chunk_fn)
+        self.frozen = freeze
+        if freeze:
+            weights = self.params
+            self._infer = jax.jit(lambda obs: self.chunk_fn(weights, obs))
+        else:
+            chunk = jax.jit(self.chunk_fn)
+            self._infer = lambda obs: chunk(self.params, obs)
         self.compile_s: float | None = None
         self.infer_ms: float | None = None
         if warmup_batch:
@@ -209,7 +221,7 @@ class Policy:
                     "read failed: re-read it or hold the last good value before querying the policy"
                 )
         start = time.perf_counter()
-        chunk = np.asarray(self._infer(self.params, select_obs(self.config.model, obs)))
+        chunk = np.asarray(self._infer(select_obs(self.config.model, obs)))
         self.infer_ms = (time.perf_counter() - start) * 1e3
         return chunk
 

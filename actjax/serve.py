@@ -222,6 +222,9 @@ class ServeArgs:
     # "auto": bf16 where this CPU multiplies bf16 natively (AVX512-BF16, AMX), else float32
     # (the faster path of each, bench/RESULTS.md); "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
+    # the weights compiled into the program as constants (Policy's freeze), ≈ 10 % off a CPU
+    # chunk (bench/RESULTS.md), for a second copy of them in memory
+    freeze: bool = True
     host: str = "127.0.0.1"  # 0.0.0.0 to accept other machines (an open port: trusted networks only)
     port: int = 8000
 
@@ -230,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
     from actjax.policy import Policy  # loads jax and the model: not needed by the client side
 
     args = tyro.cli(ServeArgs, args=argv)
-    policy = Policy.load(args.checkpoint, args.step, compute_dtype=args.compute_dtype)
+    policy = Policy.load(args.checkpoint, args.step, compute_dtype=args.compute_dtype, freeze=args.freeze)
     server = PolicyServer(policy, args.host, args.port, run=str(args.checkpoint))
     print(f"serving {policy.config.name} ({policy.config.variant.value}) from {args.checkpoint} "
           f"step {policy.step} on ws://{args.host}:{args.port}; "

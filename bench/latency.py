@@ -99,7 +99,7 @@ def run_actjax_worker(args) -> dict:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     config = build_actjax_config(args)
     t0 = time.perf_counter()
-    policy = Policy.random_init(config, seed=args.seed, warmup_batch=None)
+    policy = Policy.random_init(config, seed=args.seed, warmup_batch=None, freeze=args.freeze)
     build_s = time.perf_counter() - t0
     obs = config.model.fake_obs(1, seed=args.seed)
 
@@ -128,6 +128,7 @@ def run_actjax_worker(args) -> dict:
         "width": args.width,
         "threads": args.threads,
         "compute_dtype": args.compute_dtype,
+        "freeze": args.freeze,
         "affinity": sorted(os.sched_getaffinity(0)),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "build_s": round(build_s, 3),
@@ -248,6 +249,7 @@ def markdown(report) -> str:
         f"{m.get('lerobot_versions', 'no reference')}. Batch 1, one {m['chunk']}-step chunk, random weights, "
         "paper config ACT-o+τ with 1 decoder layer (decoder output \"first\"); actjax times "
         f"`Policy.infer_chunk` (numpy in/out, normalisation inside) with compute dtype {m['compute_dtype']}"
+        + (", the weights compiled in (`Policy(freeze=True)`, hw.deploy's default)" if m.get("freeze") else "")
         + (f" and XLA flags `{m['extra_xla_flags']}`" if m["extra_xla_flags"] else "")
         + "; LeRobot times `ACTPolicy.predict_action_chunk` (inputs already normalised). "
         f"≥{m['runs']} timed calls (and ≥{m['min_time']} s) after {m['warmup']} warm-up calls per case; "
@@ -316,6 +318,7 @@ def orchestrate(args) -> int:
         "warmup": args.warmup,
         "min_time": args.min_time,
         "compute_dtype": args.compute_dtype,
+        "freeze": args.freeze,
         "extra_xla_flags": args.xla_flags,
         "json": str(Path(args.json).resolve().relative_to(REPO)) if Path(args.json).resolve().is_relative_to(REPO) else args.json,
     }
@@ -329,6 +332,7 @@ def orchestrate(args) -> int:
             wargs = common_worker_args(args, case)
             progress.update(task, description=f"{case['threads']} thr, {fmt_case(case)}: actjax")
             a_cmd = prefix + me + ["--worker", "actjax", "--compute-dtype", args.compute_dtype, "--config", args.config] + wargs
+            a_cmd += ["--freeze"] if args.freeze else []
             if args.compilation_cache:
                 a_cmd += ["--compilation-cache", args.compilation_cache]
             a = run_worker(a_cmd, env, args.timeout)
@@ -390,6 +394,9 @@ def parse_args(argv=None):
     p.add_argument("--min-time", type=float, default=1.0, help="least seconds of timed calls per case")
     p.add_argument("--compute-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for the actjax workers")
+    p.add_argument("--freeze", action="store_true",
+                   help="actjax with the weights compiled in (Policy(freeze=True), hw.deploy's default); "
+                        "not the float32 baseline")
     p.add_argument("--baseline-threads", type=int, nargs="*", default=[],
                    help="thread counts at which actjax is also timed in float32 without extra XLA flags "
                         "(before/after in the same run)")

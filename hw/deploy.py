@@ -53,6 +53,9 @@ class DeployArgs:
     # natively (AVX512-BF16, AMX), else float32 (the faster path of each, bench/RESULTS.md);
     # "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
+    # with --checkpoint: the weights compiled into the program as constants (Policy's freeze),
+    # ≈ 10 % off a CPU chunk (bench/RESULTS.md), for a second copy of them in memory
+    freeze: bool = True
     seconds: float = 20.0  # how long the policy runs
     hz: float = 50.0  # control rate
     start_pose: tuple[float, ...] | None = None  # one position per joint (rad); default: the data's mean qpos
@@ -128,7 +131,7 @@ def deploy(args: DeployArgs) -> dict:
         if args.server is not None:
             policy = PolicyClient(args.server, timeout_s=args.server_timeout_s)
         else:
-            policy = Policy.load(args.checkpoint, args.step, compute_dtype=args.compute_dtype)
+            policy = Policy.load(args.checkpoint, args.step, compute_dtype=args.compute_dtype, freeze=args.freeze)
         cfg = policy.config
         print(f"loaded {cfg.name} ({cfg.variant.value}, {cfg.model.compute_dtype} compute) in "
               f"{time.perf_counter() - t0:.1f} s", flush=True)

@@ -110,7 +110,13 @@ class ControllerPolicy:
         self.policy = policy
         self.ctrl = policy.controller()
         # jitted with the carry donated when the runtime offers it
-        self._step = self.ctrl.jitted() if hasattr(self.ctrl, "jitted") else jax.jit(self.ctrl.step)
+        if getattr(policy, "frozen", False):  # the weights compiled in, as its infer_chunk (Policy)
+            weights, step = policy.params, self.ctrl.step
+            donate = (0,) if hasattr(self.ctrl, "jitted") else ()
+            self._step = jax.jit(lambda carry, obs: step(weights, carry, obs), donate_argnums=donate)
+        else:
+            jitted = self.ctrl.jitted() if hasattr(self.ctrl, "jitted") else jax.jit(self.ctrl.step)
+            self._step = lambda carry, obs: jitted(policy.params, carry, obs)
         self.carry = None
         self.reset()
 
@@ -128,7 +134,7 @@ class ControllerPolicy:
         return first
 
     def __call__(self, obs: dict) -> np.ndarray:
-        self.carry, action = self._step(self.policy.params, self.carry, _batch(obs))
+        self.carry, action = self._step(self.carry, _batch(obs))
         return _unbatch(action, "an action", 2)
 
 

@@ -64,6 +64,15 @@ def test_compiled_chunk_equals_unjitted_model(policy):
     np.testing.assert_allclose(chunk, want, rtol=2e-5, atol=2e-5)
 
 
+def test_frozen_policy_gives_the_same_chunks(state_policy):
+    """freeze compiles the weights into the program (hw.deploy's and actjax.serve's default):
+    the same chunks to float rounding."""
+    frozen = Policy(state_policy.config, state_policy.params, state_policy.norm_stats, freeze=True)
+    assert frozen.frozen and not state_policy.frozen
+    obs = _real_obs(state_policy.config.model, 3, seed=2)
+    np.testing.assert_allclose(frozen.infer_chunk(obs), state_policy.infer_chunk(obs), rtol=1e-5, atol=1e-5)
+
+
 def test_batches_are_independent(policy):
     cfg = policy.config.model
     obs = _real_obs(cfg, 2, seed=1)  # batch 2 and 1 are compiled already (fixture, test above)

@@ -89,6 +89,17 @@ def test_debug_policy_in_the_loop_both_runtimes(emu, bus, debug_policy):
     _safe_writes(emu.client, bus.tick_lo, bus.tick_hi, bus.step_ticks)
 
 
+def test_frozen_policy_steps_the_controller_like_the_unfrozen_one(debug_policy):
+    """ControllerPolicy of a frozen Policy (weights compiled in: deploy's default) gives the
+    actions the unfrozen one gives, tick after tick (temporal ensembling's carry included)."""
+    frozen = Policy(debug_policy.config, debug_policy.params, debug_policy.norm_stats, freeze=True)
+    runners = [ControllerPolicy(p) for p in (frozen, debug_policy)]
+    for seed in range(3):
+        obs = {k: v[0] for k, v in debug_policy.config.model.fake_obs(1, seed).items()}
+        a, b = (r(obs) for r in runners)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_sources_checked_against_the_config():
     model = get_config("debug").model
 

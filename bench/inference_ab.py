@@ -1,13 +1,17 @@
-"""The decoder's zero-query fold against the full first self-attention, one process, alternating.
+"""Batch-1 chunk programs side by side in one process, alternating: the inference shortcuts.
 
-    taskset -c 0,1 python bench/decoder_fold_ab.py --compute-dtype bfloat16 \
+    taskset -c 0,1 python bench/inference_ab.py --compute-dtype bfloat16 \
         --xla-flags=--xla_cpu_experimental_onednn_fusion_type=dot
 
-At inference `DecoderLayer` takes ACT's zero queries as one (1, 1, D) row and computes its first
-self-attention as the values' projection (`MultiHeadAttention.of_uniform_values`). "old" patches
-that shortcut out: the zero row is spelled out per query and attended as before. Both programs
-are compiled in this process and timed in alternating rounds, so load and clock drift fall on
-both; prints XLA's FLOP count of each, the largest chunk difference, and the medians.
+  old     the decoder's first self-attention spelled out per query (before the fold)
+  fold    the code as it is: `DecoderLayer` takes ACT's zero queries as one (1, 1, D) row and
+          computes that self-attention as the values' projection
+          (`MultiHeadAttention.of_uniform_values`); weights passed as arguments
+  frozen  the same with the weights compiled in as constants (`Policy(freeze=True)`, hw.deploy's
+          and actjax.serve's default): XLA evaluates what depends on the weights alone at compile
+          time
+The programs are compiled here and timed in alternating rounds, so load and clock drift fall on
+all; prints XLA's FLOP count of each, the largest chunk difference from "old", and the medians.
 """
 
 from __future__ import annotations
@@ -55,32 +59,39 @@ def main() -> None:
 
     import jax
 
+    params = policy.params
     programs = {}
-    for name, impl in (("fold", transformer.DecoderLayer._self_attention), ("old", full_self_attention)):
+    for name, impl, frozen in (("old", full_self_attention, False), ("fold", transformer.DecoderLayer._self_attention, False),
+                               ("frozen", transformer.DecoderLayer._self_attention, True)):
         with mock.patch.object(transformer.DecoderLayer, "_self_attention", impl):
             # a new function each time: jax.jit(policy.chunk_fn) would reuse the first trace
-            compiled = jax.jit(lambda p, o: policy.chunk_fn(p, o)).lower(policy.params, obs).compile()
+            if frozen:
+                compiled = jax.jit(lambda o: policy.chunk_fn(params, o)).lower(obs).compile()
+            else:
+                compiled = jax.jit(lambda p, o: policy.chunk_fn(p, o)).lower(params, obs).compile()
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list | tuple) else cost
-        programs[name] = compiled
+        programs[name] = (lambda o, c=compiled: c(o)) if frozen else (lambda o, c=compiled: c(params, o))
         print(f"{name}: {cost.get('flops', 0.0) / 1e9:.3f} GFLOP (XLA's count)", flush=True)
-    chunks = [np.asarray(f(policy.params, obs)) for f in programs.values()]
-    print(f"max |fold - old| {np.abs(chunks[0] - chunks[1]).max():.2e} of {np.abs(chunks[1]).max():.2f}")
+    chunks = {name: np.asarray(f(obs)) for name, f in programs.items()}
+    for name in ("fold", "frozen"):
+        print(f"max |{name} - old| {np.abs(chunks[name] - chunks['old']).max():.2e} of {np.abs(chunks['old']).max():.2f}")
     times = {name: [] for name in programs}
     for r in range(args.rounds):
-        order = list(programs.items()) if r % 2 == 0 else list(programs.items())[::-1]
+        order = list(programs.items()) if r % 2 == 0 else list(programs.items())[::-1]  # no fixed slot
         for name, f in order:
             for _ in range(3):
-                np.asarray(f(policy.params, obs))
+                np.asarray(f(obs))
             for _ in range(args.calls):
                 t0 = time.perf_counter()
-                np.asarray(f(policy.params, obs))
+                np.asarray(f(obs))
                 times[name].append(time.perf_counter() - t0)
     for name, t in times.items():
         ms = 1e3 * np.asarray(t)
-        print(f"{name:5s} median {np.median(ms):.2f} ms  p10 {np.percentile(ms, 10):.2f}  min {ms.min():.2f}  "
+        print(f"{name:6s} median {np.median(ms):.2f} ms  p10 {np.percentile(ms, 10):.2f}  min {ms.min():.2f}  "
               f"({len(ms)} calls)")
-    print(f"fold / old (medians): {np.median(times['fold']) / np.median(times['old']):.2f}")
+    for name in ("fold", "frozen"):
+        print(f"{name} / old (medians): {np.median(times[name]) / np.median(times['old']):.2f}")
 
 
 if __name__ == "__main__":
