@@ -164,8 +164,10 @@ class Policy:
         constants (torch's "freezing"), so XLA evaluates what depends on the weights alone (the
         decoder's first layer up to its cross-attention queries) once at compile time and may lay
         the weights out for its kernels: ≈ 10 % off the CPU chunk (bench/RESULTS.md), for a second
-        copy of the weights inside the program. `params` and `controller()` are unchanged; a later
-        change to `params` does not reach a frozen `infer_chunk`."""
+        copy of the weights inside the program, a longer first compile (8.3 against 2.7 s for a
+        1-camera paper config on 2 cores) and, under the persistent compilation cache, an entry
+        the size of the weights per checkpoint. `params` and `controller()` are unchanged; a
+        later change to `params` does not reach a frozen `infer_chunk`."""
         dtype = inference_dtype(compute_dtype, config.model.compute_dtype)
         if dtype != config.model.compute_dtype:
             config = dataclasses.replace(config, model=dataclasses.replace(config.model, compute_dtype=dtype))

@@ -223,7 +223,8 @@ class ServeArgs:
     # (the faster path of each, bench/RESULTS.md); "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
     # the weights compiled into the program as constants (Policy's freeze), ≈ 10 % off a CPU
-    # chunk (bench/RESULTS.md), for a second copy of them in memory
+    # chunk (bench/RESULTS.md), for a second copy of them in memory and a few seconds more of
+    # the first compile
     freeze: bool = True
     host: str = "127.0.0.1"  # 0.0.0.0 to accept other machines (an open port: trusted networks only)
     port: int = 8000

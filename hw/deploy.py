@@ -54,7 +54,8 @@ class DeployArgs:
     # "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
     # with --checkpoint: the weights compiled into the program as constants (Policy's freeze),
-    # ≈ 10 % off a CPU chunk (bench/RESULTS.md), for a second copy of them in memory
+    # ≈ 10 % off a CPU chunk (bench/RESULTS.md), for a second copy of them in memory and a few
+    # seconds more of the first compile
     freeze: bool = True
     seconds: float = 20.0  # how long the policy runs
     hz: float = 50.0  # control rate
