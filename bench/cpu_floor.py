@@ -74,6 +74,8 @@ class Args:
     """Bytes per copy buffer for the DRAM figure (two buffers; far above any LLC)."""
     copy_repeats: int = 20
     """Timings per bandwidth figure (the best counts)."""
+    freeze: bool = False
+    """Weights compiled into the program as constants (Policy(freeze=True), hw.deploy's default)."""
     out: str = "bench/results/cpu_floor.json"
     """JSON file of the rows and bandwidths."""
 
@@ -174,24 +176,29 @@ def bench(args: Args) -> dict:
         stored = precision.store_weights(policy.params, storage)
         fn = jax.jit(lambda s, o: policy.chunk_fn(precision.load_weights(s), o))
         t0 = time.perf_counter()
-        compiled = fn.lower(stored, obs).compile()
+        if args.freeze:  # the weights compiled in, as Policy(freeze=True) does
+            program = jax.jit(lambda o, s=stored: policy.chunk_fn(precision.load_weights(s), o)).lower(obs).compile()
+            call = lambda s, o, f=program: f(o)  # noqa: E731 (time_chunk's call shape)
+        else:
+            program = call = fn.lower(stored, obs).compile()
         compile_s = time.perf_counter() - t0
-        chunk = np.asarray(compiled(stored, obs))
+        chunk = np.asarray(call(stored, obs))
         reference = chunk if reference is None else reference
-        cost = compiled.cost_analysis()
+        cost = program.cost_analysis()
         cost = cost[0] if isinstance(cost, list | tuple) else cost
         row = {"storage": storage, "compile_s": round(compile_s, 2),
                "weights_read_bytes": weights_read(fn, stored, obs),
                "xla_bytes_accessed": float(cost.get("bytes accessed", 0.0)),
                "max_abs_diff_vs_first": float(np.abs(chunk - reference).max()),
                "max_abs_chunk": float(np.abs(reference).max()),
-               **time_chunk(compiled, stored, obs, args)}
+               **time_chunk(call, stored, obs, args)}
         row["fits_llc"] = row["weights_read_bytes"] <= llc_bytes
         rows.append(row)
         console.print(f"{storage}: compiled in {compile_s:.1f} s, median {row['median_ms']:.2f} ms", highlight=False)
     bw = bandwidths(args, llc_bytes)
     t = args.threads
-    table = Table(title=f"state-only {args.config} chunk, {t} thread(s), compute {args.compute_dtype}")
+    table = Table(title=f"state-only {args.config} chunk, {t} thread(s), compute {args.compute_dtype}"
+                        + (", weights compiled in" if args.freeze else ""))
     for col in ("storage", "weights read (MB)", "fits LLC", "XLA bytes (MB)", "floor DRAM (ms)", "floor LLC (ms)",
                 "floor (ms)", "median (ms)", "min (ms)", "median / floor", "max |Δ| vs first", "other load"):
         table.add_column(col, justify="right")
@@ -210,7 +217,8 @@ def bench(args: Args) -> dict:
     console.print(f"last-level cache: {llc_desc}; CPU flags: {cpu_flags()}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     console.print("storage float32 = the kernels as the Policy holds them: float32, or bf16 under compute bfloat16 "
                   "(precision.cast_for_inference); weights read counts each leaf the chunk needs once")
-    return {"config": args.config, "threads": t, "compute_dtype": args.compute_dtype, "llc_bytes": llc_bytes,
+    return {"config": args.config, "threads": t, "compute_dtype": args.compute_dtype, "freeze": args.freeze,
+            "llc_bytes": llc_bytes,
             "llc": llc_desc, "cpu_flags": cpu_flags(), "machine": machine_description(),
             "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "affinity": sorted(os.sched_getaffinity(0)), "bandwidth_gbps": bw, "rows": rows}
