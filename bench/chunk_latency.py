@@ -50,6 +50,8 @@ class Args:
     batch: int = 1
     # Override the config's compute dtype.
     compute_dtype: Literal["float32", "bfloat16"] | None = None
+    # The weights compiled into the program (Policy(freeze=True), hw.deploy's default).
+    freeze: bool = False
     # Benchmark a trained run instead (its config decides cameras; --cameras is ignored).
     run_dir: str | None = None
     # Also write the rows (and machine, load) as JSON here.
@@ -70,11 +72,12 @@ def bench(args: Args) -> list[dict]:
     console = Console()
     load_before = loadavg()
     if args.run_dir:
-        policies = [("run", lambda: Policy.load(args.run_dir, warmup_batch=args.batch))]
+        policies = [("run", lambda: Policy.load(args.run_dir, warmup_batch=args.batch, freeze=args.freeze))]
     else:
         base = get_config(args.config)
         policies = [
-            (n, lambda n=n: Policy.random_init(camera_config(base, n, args.image_size, args.compute_dtype), warmup_batch=args.batch))
+            (n, lambda n=n: Policy.random_init(camera_config(base, n, args.image_size, args.compute_dtype),
+                                                  warmup_batch=args.batch, freeze=args.freeze))
             for n in args.cameras
         ]
     rows = []
@@ -97,7 +100,8 @@ def bench(args: Args) -> list[dict]:
                 "min_ms": times[0],
             }
         )
-    table = Table(title=f"{args.config}: batch-{args.batch} chunk latency on {jax.devices()[0].device_kind} ({jax.default_backend()})")
+    table = Table(title=f"{args.config}: batch-{args.batch} chunk latency on {jax.devices()[0].device_kind} "
+                        f"({jax.default_backend()}){', weights compiled in' if args.freeze else ''}")
     for col in ("cameras", "encoder tokens", "compile+first call (s)", "median (ms)", "p90 (ms)", "min (ms)"):
         table.add_column(col, justify="right")
     for r in rows:
@@ -114,7 +118,7 @@ def bench(args: Args) -> list[dict]:
             "config": args.config, "batch": args.batch, "runs": args.runs, "rows": rows,
             "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
             "machine": machine(), "load_before": load_before, "load_after": load_after,
-            "jax": jax.__version__, "compute_dtype": args.compute_dtype or "config default",
+            "jax": jax.__version__, "compute_dtype": args.compute_dtype or "config default", "freeze": args.freeze,
         }
         Path(args.out).write_text(json.dumps(report, indent=2))
     return rows

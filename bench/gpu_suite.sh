@@ -7,6 +7,7 @@
 #
 # Parts (H100 timings from 2026-12-13 in brackets, compile included):
 #   latency         batch-1 chunk latency, 0/1/3 cameras, fp32 and bf16 [~100 s]
+#   latencyfrozen   the same with the weights compiled in (Policy(freeze=True), hw.deploy's default)
 #   train:B[,B..]   actjax train step, paper config, fp32 + bf16 at each batch [~70-145 s a case:
 #                   XLA's GPU conv autotuning dominates the compile]
 #   lerobot         LeRobot's train step, batch 8/16, fp32/bf16 autocast [~80 s]
@@ -78,8 +79,8 @@ while [ $# -gt 0 ]; do  # `study` takes every argument after it
 done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
-  latency | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | tiles | study) ;;
-  *) echo "unknown part '$part' (latency, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, tiles, study ARGS)"; exit 2 ;;
+  latency | latencyfrozen | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | tiles | study) ;;
+  *) echo "unknown part '$part' (latency, latencyfrozen, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, tiles, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -131,10 +132,11 @@ best_tiling() {  # best_tiling DTYPE "V,V": the variants, tilebest -> the tiles 
 
 for part in "${parts[@]}"; do
   case $part in
-  latency)
+  latency | latencyfrozen)
+    freeze=$([ "$part" = latencyfrozen ] && echo --freeze)
     for dt in float32 bfloat16; do
       step 80 chunk_latency.log python3 bench/chunk_latency.py --config aloha_solo_act_o_tau \
-        --compute-dtype "$dt" --out "$OUT/chunk_latency_$dt.json"
+        --compute-dtype "$dt" $freeze --out "$OUT/chunk_latency_$dt${freeze:+_frozen}.json"
     done ;;
   train:*)
     step 300 train_throughput.log python3 bench/train_throughput.py --configs aloha_solo_act_o_tau \
