@@ -128,7 +128,7 @@ def errors(name: str, fn, call, dtype, cache: dict) -> dict:
 
 def tiling_name(impl: str) -> str:
     """train_variants.py's name for a pallas row's tiling (pallas -> the default's)."""
-    tiling = fa.Tiling(*map(int, impl.split("@")[1].split(","))) if "@" in impl else None
+    tiling = fa.Tiling.parse(impl.split("@")[1]) if "@" in impl else None
     return "tile" + "_".join(map(str, tiling or fa.Tiling()))
 
 
@@ -169,7 +169,7 @@ def main() -> None:
     rows = []
     for dtype in args.dtypes:
         dt = jnp.dtype(dtype)
-        tilings = [fa.Tiling(*map(int, t.split(","))) for t in args.tilings]
+        tilings = [fa.Tiling.parse(t) for t in args.tilings]
         impls = implementations(dt, tilings)
         names = args.impls + [n for n in impls if n.startswith("pallas@")]
         for shape in args.shapes:

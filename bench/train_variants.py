@@ -281,8 +281,8 @@ def variant(part: str) -> Variant:
     """VARIANTS[part], or the flash tiling that `tileR_I_W_S` names (KeyError if neither)."""
     if part.startswith("tile") and part not in VARIANTS:
         try:
-            tiling = flash_attention.Tiling(*map(int, part.removeprefix("tile").split("_")))
-        except (TypeError, ValueError):
+            tiling = flash_attention.Tiling.parse(part.removeprefix("tile"))
+        except ValueError:
             raise KeyError(part) from None
         return Variant(lambda: mock.patch.dict(flash_attention.TILINGS, dict.fromkeys(flash_attention.TILINGS, tiling)),
                        True)
@@ -293,11 +293,11 @@ def check_variant(name: str, dtype: str) -> str | None:
     """Why `name` (parts joined by +) cannot run in `dtype`, or None."""
     for part in name.split("+"):
         try:
-            variant(part)
+            v = variant(part)
         except KeyError:
             return f"unknown variant {part!r}; choose from {', '.join(VARIANTS)}, tileR_I_W_S"
-        if dtype not in variant(part).dtypes:
-            return f"variant {part!r} needs --dtype {' or '.join(variant(part).dtypes)}"
+        if dtype not in v.dtypes:
+            return f"variant {part!r} needs --dtype {' or '.join(v.dtypes)}"
     return None
 
 

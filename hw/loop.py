@@ -110,7 +110,7 @@ class ControllerPolicy:
         self.policy = policy
         self.ctrl = policy.controller()
         # jitted with the carry donated when the runtime offers it
-        if getattr(policy, "frozen", False):  # the weights compiled in, as its infer_chunk (Policy)
+        if policy.frozen:  # the weights compiled in, as its infer_chunk (Policy)
             weights, step = policy.params, self.ctrl.step
             donate = (0,) if hasattr(self.ctrl, "jitted") else ()
             self._step = jax.jit(lambda carry, obs: step(weights, carry, obs), donate_argnums=donate)

@@ -46,8 +46,17 @@ class Tiling(NamedTuple):
     warps: int = 4
     stages: int = 2
 
+    @classmethod
+    def parse(cls, text: str) -> Tiling:
+        """From "R,I,W,S" or "R_I_W_S" (the benchmarks' spellings); ValueError if not 4 ints."""
+        parts = text.replace("_", ",").split(",")
+        if len(parts) != len(cls._fields):
+            raise ValueError(f"a tiling is {len(cls._fields)} integers R,I,W,S, got {text!r}")
+        return cls(*map(int, parts))
 
-# Measured per dtype on an H200 (bench/attention_kernels.py --tilings, bench/RESULTS.md).
+
+# Per dtype; swept on an H100 (bench/attention_kernels.py --tilings, bench/RESULTS.md): the
+# defaults were the fastest in both dtypes.
 TILINGS = {jnp.dtype(jnp.bfloat16): Tiling(), jnp.dtype(jnp.float32): Tiling()}
 
 

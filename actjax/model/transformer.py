@@ -79,7 +79,7 @@ class MultiHeadAttention(nnx.Module):
     def __call__(self, q, k, v, mask=None, keys: Keys | None = None):
         """q (B or 1, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend. Queries of batch 1 are
         shared by the batch: projected once, then broadcast."""
-        b, lk, d = k.shape
+        b, _, d = k.shape
         lq, h = q.shape[1], self.n_heads
 
         def heads(x):
