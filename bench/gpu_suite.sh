@@ -32,7 +32,9 @@
 #                   becomes it (variants32:lerobot_arch+flash+tilebest) [~2 s a tiling and dtype]
 #   nhwc32:V[,V..]  the same in float32 with XLA_FLAGS=--xla_gpu_force_conv_nhwc=true (XLA's
 #                   float32 convolutions are NCHW by default)
-#   lerobot:B[,B..] LeRobot's train step at these batches only, fp32/bf16 [~20 s a case]
+#   lerobot:B[,B..][@L] LeRobot's train step at these batches only, fp32/bf16 [~20 s a case]; @L runs
+#                   L decoder layers instead of LeRobot's default 1 (lerobot:16@7: the paper config's 7,
+#                   all of them used, as actjax's paper config runs them)
 #   perf21          issue 21 in one call (≈ 8 min on an H100, ≈ 5 on an H200): LeRobot at batch 16,
 #                   then per dtype one train_variants process: bf16 baseline, the exact candidates
 #                   (maxpool_vjp+s2d_conv1) and everything (+sdpa+bf16_params); fp32 baseline and
@@ -80,7 +82,7 @@ done
 for part in "${parts[@]}"; do  # refuse a misspelt part before spending device time on the install
   case $part in
   latency | latencyfrozen | train:* | lerobot | lerobot:* | eval | cam | mjx:* | profile:* | variants:* | variants32:* | nhwc32:* | perf21 | flash21 | runs:* | attn | tiles | study) ;;
-  *) echo "unknown part '$part' (latency, latencyfrozen, train:B, lerobot[:B], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, tiles, study ARGS)"; exit 2 ;;
+  *) echo "unknown part '$part' (latency, latencyfrozen, train:B, lerobot[:B[@L]], eval, cam, mjx:TASKS, profile:DTYPES, variants:V, variants32:V, nhwc32:V, perf21, flash21, runs:R, attn, tiles, study ARGS)"; exit 2 ;;
   esac
 done
 if [[ " ${parts[*]} " == *" study "* ]]; then
@@ -107,8 +109,10 @@ step() {  # step SECONDS LOGNAME CMD...: run one benchmark under its own limit, 
   echo "== rc=$? after ${SECONDS}s total" | tee -a "$OUT/$log"
 }
 
-lerobot_batches() {  # lerobot_batches ":B,B" (or ""): LeRobot's train step, fp32 and bf16 at each batch
-  local batches=${1#:}
+lerobot_batches() {  # lerobot_batches ":B,B[@L]" (or ""): LeRobot's train step, fp32 and bf16 at each batch
+  local spec=${1#:} layers=1
+  [[ $spec == *@* ]] && layers=${spec#*@}
+  local batches=${spec%%@*}
   mkdir -p /tmp/site
   [ -f /tmp/site/.installed ] || { python3 -m pip install -q --no-deps --no-index --target /tmp/site \
     $(ls .wheels_ref/*.whl | grep -v torchvision) && touch /tmp/site/.installed; }  # the image's torch 2.11 has its torchvision
@@ -116,7 +120,7 @@ lerobot_batches() {  # lerobot_batches ":B,B" (or ""): LeRobot's train step, fp3
     for d in fp32 bf16; do
       PYTHONPATH=/tmp/site step 45 lerobot_train.log python3 bench/reference_lerobot.py train \
         --device cuda --batch "$b" --dtype $d --cameras 3 --height 480 --width 640 --steps 20 \
-        --warmup 3  # prints its result as the last JSON line of the log
+        --warmup 3 --decoder-layers "$layers"  # prints its result as the last JSON line of the log
     done
   done
 }

@@ -328,6 +328,7 @@ def run_train(args) -> dict:
         "cameras": args.cameras,
         "height": args.height,
         "width": args.width,
+        "decoder_layers": args.decoder_layers,
         "steps": args.steps,
         "first_step_s": round(first_s, 3),
         "step": summarize(times),
