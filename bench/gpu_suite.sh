@@ -21,7 +21,7 @@
 #                   XLA's CUDA graphs off [≈ 9 min on an H100]; follow with profile:bfloat16@flash
 #   variants:V[,V..] candidate speed-ups of the bf16 batch-16 train step, one process
 #                   (bench/train_variants.py: baseline, maxpool_vjp, s2d_conv1, sdpa, bf16_params,
-#                   strided_maxpool, fold_bn, flash, lerobot_arch, hash_dropout, rbg; join with +)
+#                   strided_maxpool, fold_bn, flash, lerobot_arch, hash_dropout, rbg, pool_first; join with +)
 #                   [~100 s + ~60 s a variant; VARIANTS_LIMIT_S=N raises the 270 s limit]
 #   attn            ACT's attention fwd + bwd at the paper's shapes: XLA, cuDNN, the Pallas kernels
 #                   with and without dropout, bf16 and fp32 (bench/attention_kernels.py) [~60 s]

@@ -15,6 +15,10 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
   s2d_conv1         conv1 (7x7, stride 2, 3 channels) as a 4x4 stride-1 conv on the 2x2
                     space-to-depth image (12 channels, resnet.conv1_space_to_depth): the same
                     sums, a tensor-core friendlier shape
+  pool_first        the stem's frozen BN and ReLU after the max-pool (resnet.norm_relu_then_pool:
+                    a per-channel monotone map commutes with max, as min where the scale is
+                    negative): the same output, a quarter of the elements; the same gradient but
+                    where two window elements round to one normalised value
   sdpa              the config option model.attention "cudnn": attention through
                     jax.nn.dot_product_attention, cuDNN's fused kernel where it applies (bf16,
                     unmasked), XLA's otherwise (MultiHeadAttention.attend_fused). NOT exact in
@@ -207,14 +211,24 @@ def fold_bn():
     return stack
 
 
-def s2d_stem(self, x):
-    """ResNet18.stem with conv1 as the space-to-depth conv."""
+def s2d_stem_conv(self, x):
+    """ResNet18.stem_conv as the space-to-depth conv."""
     x = x.astype(self.dtype)
-    return jax.nn.relu(self.bn1(resnet.conv1_space_to_depth(x, self.conv1.kernel[...], self.conv1.dtype or x.dtype)))
+    return resnet.conv1_space_to_depth(x, self.conv1.kernel[...], self.conv1.dtype or x.dtype)
 
 
 def s2d_conv1():
-    return mock.patch.object(resnet.ResNet18, "stem", s2d_stem)
+    return mock.patch.object(resnet.ResNet18, "stem_conv", s2d_stem_conv)
+
+
+def _pool_first_stem(self, x):
+    if not isinstance(self.bn1, resnet.FrozenBatchNorm):  # GroupNorm's statistics need every element
+        return self.pool(self.stem(x))
+    return resnet.norm_relu_then_pool(self.stem_conv(x), self.bn1, self.pool)
+
+
+def pool_first():
+    return mock.patch.object(resnet.ResNet18, "stem_pooled", _pool_first_stem)
 
 
 @contextlib.contextmanager
@@ -263,6 +277,7 @@ VARIANTS = {
     "baseline": Variant(contextlib.nullcontext, True),
     "maxpool_vjp": Variant(maxpool_vjp, True),
     "s2d_conv1": Variant(s2d_conv1, True),
+    "pool_first": Variant(pool_first, True),
     "sdpa": Variant(contextlib.nullcontext, False, model={"attention": "cudnn"}),
     "bf16_params": Variant(contextlib.nullcontext, True, dtypes=("bfloat16",), train={"bf16_params": True}),
     "strided_maxpool": Variant(strided_maxpool, True),

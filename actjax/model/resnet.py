@@ -30,9 +30,13 @@ class FrozenBatchNorm(nnx.Module):
         self.running_mean = FrozenStat(jnp.zeros((channels,), jnp.float32))
         self.running_var = FrozenStat(jnp.ones((channels,), jnp.float32))
 
-    def __call__(self, x):
+    def affine(self):
+        """(scale, shift) per channel: the frozen statistics as the affine map they are."""
         scale = self.weight[...] * jax.lax.rsqrt(self.running_var[...] + BN_EPS)
-        shift = self.bias[...] - self.running_mean[...] * scale
+        return scale, self.bias[...] - self.running_mean[...] * scale
+
+    def __call__(self, x):
+        scale, shift = self.affine()
         return x * scale.astype(x.dtype) + shift.astype(x.dtype)
 
 
@@ -149,6 +153,25 @@ def _mask_grad_bwd(res, g):
 max_pool_3x3_s2_mask_grad.defvjp(_mask_grad_fwd, _mask_grad_bwd)
 
 
+def norm_relu_then_pool(x, norm: FrozenBatchNorm, pool):
+    """pool(relu(norm(x))) for a max-pool `pool`, with the norm and the ReLU applied after it.
+
+    A frozen BatchNorm followed by ReLU is, per channel, a monotone map: non-decreasing where the
+    scale is >= 0, non-increasing where it is < 0. The max over a window commutes with a
+    non-decreasing map and becomes the min (-max(-x)) under a non-increasing one, and rounding
+    is monotone too, so the output is the same, computed on a quarter of the stem's elements.
+    What the backward saves is the full-resolution ReLU/BN gradient pass, its largest
+    elementwise kernel. The gradient is the same to rounding (each window's cotangent is scaled
+    before overlapping windows sum, not after), except where two window elements round to the
+    same normalised value: the pool then routes the cotangent to the first maximum of `x`, not of
+    relu(norm(x)), an equally valid subgradient.
+    """
+    scale, shift = norm.affine()
+    flip = jnp.where(scale < 0, -1.0, 1.0).astype(x.dtype)  # ±1: exact
+    pooled = flip * pool(flip * x)
+    return jax.nn.relu(pooled * scale.astype(x.dtype) + shift.astype(x.dtype))
+
+
 def conv1_space_to_depth(x, kernel, dtype):
     """torch's conv1 (7x7, stride 2, pad 3) as a VALID 4x4 stride-1 conv of the 2x2 space-to-depth
     image (4x the channels): the same products and sums, a tensor-core friendlier shape than 3
@@ -212,15 +235,22 @@ class ResNet18(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, x):
-        x = self.pool(self.stem(x))
+        x = self.stem_pooled(x)
         for name in ("layer1", "layer2", "layer3", "layer4"):
             for block in getattr(self, name):
                 x = block(x)
         return x
 
+    def stem_pooled(self, x):
+        """torchvision's conv1, bn1, ReLU, max-pool."""
+        return self.pool(self.stem(x))
+
+    def stem_conv(self, x):
+        return self.conv1(x.astype(self.dtype))
+
     def stem(self, x):
         """conv1 (7x7, stride 2), bn1, ReLU: the part before the max-pool."""
-        return jax.nn.relu(self.bn1(self.conv1(x.astype(self.dtype))))
+        return jax.nn.relu(self.bn1(self.stem_conv(x)))
 
     def pool(self, x):
         """torch MaxPool2d(3, 2, padding=1), which pads with -inf."""

@@ -297,6 +297,33 @@ def test_max_pool_mask_gradient_is_select_and_scatter_bit_for_bit(shape, dtype):
     np.testing.assert_array_equal(np.asarray(got_vjp(g)[0], np.float32), np.asarray(want_vjp(g)[0], np.float32))
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+@pytest.mark.parametrize("pool", [resnet.max_pool_3x3_s2, resnet.max_pool_3x3_s2_mask_grad])
+def test_stem_norm_and_relu_after_the_pool_give_the_same_output_and_gradient(pool, dtype):
+    """norm_relu_then_pool: channels of negative BN scale become a min-pool; zero scale too."""
+    rng = np.random.default_rng(0)
+    c = 6
+    bn = resnet.FrozenBatchNorm(c)
+    bn.weight[...] = jnp.asarray([1.3, -0.7, 0.0, 2.0, -1.1, 0.4], jnp.float32)
+    bn.bias[...] = jnp.asarray(rng.normal(size=c), jnp.float32)
+    bn.running_mean[...] = jnp.asarray(rng.normal(size=c), jnp.float32)
+    bn.running_var[...] = jnp.asarray(rng.uniform(0.5, 2.0, size=c), jnp.float32)
+    # odd height: a part window. In bf16 two inputs can round to one normalised value, and the
+    # cotangent then goes to the larger input, not the first of the tie; inputs on a grid of 1/8
+    # stay apart after the norm here (equal inputs tie the same way in both)
+    x = rng.normal(size=(2, 11, 14, c)) if dtype == jnp.float32 else rng.integers(-24, 25, (2, 11, 14, c)) / 8
+    x = jnp.asarray(x).astype(dtype)
+    g = jnp.asarray(rng.normal(size=(2, 6, 7, c))).astype(dtype)
+
+    want, want_vjp = jax.vjp(lambda x: pool(jax.nn.relu(bn(x))), x)
+    got, got_vjp = jax.vjp(lambda x: resnet.norm_relu_then_pool(x, bn, pool), x)
+    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(want, np.float32))
+    # the same cotangents to the same elements; scaled before the overlapping windows sum, not after
+    tol = 1e-6 if dtype == jnp.float32 else 2e-2
+    np.testing.assert_allclose(np.asarray(got_vjp(g)[0], np.float32), np.asarray(want_vjp(g)[0], np.float32),
+                               rtol=tol, atol=tol)
+
+
 @pytest.mark.parametrize("hw", [(32, 32), (33, 47)])
 def test_space_to_depth_conv1_matches_the_7x7_stride_2_conv(hw):
     rng = np.random.default_rng(0)
