@@ -222,9 +222,9 @@ class ServeArgs:
     # "auto": bf16 where this CPU multiplies bf16 natively (AVX512-BF16, AMX), else float32
     # (the faster path of each, bench/RESULTS.md); "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
-    # the weights compiled into the program as constants (Policy's freeze), ≈ 10 % off a CPU
-    # chunk (bench/RESULTS.md), for a second copy of them in memory and a few seconds more of
-    # the first compile
+    # the weights compiled into the program as constants (Policy's freeze): ≈ 10 % off a CPU
+    # chunk, 11-34 % off an H100's (bench/RESULTS.md), for a second copy of them in memory and a
+    # longer first compile (3 cameras on an H100: 25-30 s against 9-11 s)
     freeze: bool = True
     host: str = "127.0.0.1"  # 0.0.0.0 to accept other machines (an open port: trusted networks only)
     port: int = 8000

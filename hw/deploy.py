@@ -53,9 +53,9 @@ class DeployArgs:
     # natively (AVX512-BF16, AMX), else float32 (the faster path of each, bench/RESULTS.md);
     # "config": the checkpoint's; or name one
     compute_dtype: InferenceDtype = "auto"
-    # with --checkpoint: the weights compiled into the program as constants (Policy's freeze),
-    # ≈ 10 % off a CPU chunk (bench/RESULTS.md), for a second copy of them in memory and a few
-    # seconds more of the first compile
+    # with --checkpoint: the weights compiled into the program as constants (Policy's freeze):
+    # ≈ 10 % off a CPU chunk, 11-34 % off an H100's (bench/RESULTS.md), for a second copy of
+    # them in memory and a longer first compile (3 cameras on an H100: 25-30 s against 9-11 s)
     freeze: bool = True
     seconds: float = 20.0  # how long the policy runs
     hz: float = 50.0  # control rate
