@@ -18,7 +18,8 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
   pool_first        the stem's frozen BN and ReLU after the max-pool (resnet.norm_relu_then_pool:
                     a per-channel monotone map commutes with max, as min where the scale is
                     negative): the same output, a quarter of the elements; the same gradient but
-                    where two window elements round to one normalised value
+                    where two window elements round to one normalised value. Measured no gain
+                    on an H100
   sdpa              the config option model.attention "cudnn": attention through
                     jax.nn.dot_product_attention, cuDNN's fused kernel where it applies (bf16,
                     unmasked), XLA's otherwise (MultiHeadAttention.attend_fused). NOT exact in

@@ -164,7 +164,8 @@ def norm_relu_then_pool(x, norm: FrozenBatchNorm, pool):
     elementwise kernel. The gradient is the same to rounding (each window's cotangent is scaled
     before overlapping windows sum, not after), except where two window elements round to the
     same normalised value: the pool then routes the cotangent to the first maximum of `x`, not of
-    relu(norm(x)), an equally valid subgradient.
+    relu(norm(x)), an equally valid subgradient. Measured on an H100, the train step gained
+    nothing (bench/RESULTS.md), so ResNet18 does not use it; bench/train_variants.py's pool_first.
     """
     scale, shift = norm.affine()
     flip = jnp.where(scale < 0, -1.0, 1.0).astype(x.dtype)  # ±1: exact
