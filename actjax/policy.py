@@ -104,9 +104,12 @@ class Controller:
             return self._ensemble_step(params, carry, obs)
         return self._chunk_step(params, carry, obs)
 
-    def jitted(self) -> Callable:
-        """`jax.jit(step)` with the carry donated, for a control thread."""
-        return jax.jit(self.step, donate_argnums=(1,))
+    def jitted(self, frozen_params=None) -> Callable:
+        """`jax.jit(step)` with the carry donated, for a control thread. Given `frozen_params`,
+        they are compiled in as constants (Policy's freeze) and the function takes (carry, obs)."""
+        if frozen_params is None:
+            return jax.jit(self.step, donate_argnums=(1,))
+        return jax.jit(lambda carry, obs: self.step(frozen_params, carry, obs), donate_argnums=(0,))
 
     def _ensemble_step(self, params, carry, obs):
         chunk = self.chunk_fn(params, obs).astype(jnp.float32)  # (..., k, A)

@@ -41,6 +41,7 @@ def main() -> None:
     import jax.numpy as jnp
     import numpy as np
     from latency import build_actjax_config
+    from train_variants import compiled_flops
 
     from actjax.model import transformer
     from actjax.policy import Policy, select_obs
@@ -69,10 +70,8 @@ def main() -> None:
                 compiled = jax.jit(lambda o: policy.chunk_fn(params, o)).lower(obs).compile()
             else:
                 compiled = jax.jit(lambda p, o: policy.chunk_fn(p, o)).lower(params, obs).compile()
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
         programs[name] = (lambda o, c=compiled: c(o)) if frozen else (lambda o, c=compiled: c(params, o))
-        print(f"{name}: {cost.get('flops', 0.0) / 1e9:.3f} GFLOP (XLA's count)", flush=True)
+        print(f"{name}: {(compiled_flops(compiled) or 0.0) / 1e9:.3f} GFLOP (XLA's count)", flush=True)
     chunks = {name: np.asarray(f(obs)) for name, f in programs.items()}
     for name in ("fold", "frozen"):
         print(f"max |{name} - old| {np.abs(chunks[name] - chunks['old']).max():.2e} of {np.abs(chunks['old']).max():.2f}")

@@ -105,17 +105,13 @@ class ControllerPolicy:
     ensembling or chunk execution, as the checkpoint's runtime config says), batch of one."""
 
     def __init__(self, policy):
-        import jax
-
         self.policy = policy
         self.ctrl = policy.controller()
-        # jitted with the carry donated when the runtime offers it
-        if policy.frozen:  # the weights compiled in, as its infer_chunk (Policy)
-            weights, step = policy.params, self.ctrl.step
-            donate = (0,) if hasattr(self.ctrl, "jitted") else ()
-            self._step = jax.jit(lambda carry, obs: step(weights, carry, obs), donate_argnums=donate)
+        # jitted with the carry donated; the weights compiled in when its infer_chunk has them
+        if policy.frozen:
+            self._step = self.ctrl.jitted(policy.params)
         else:
-            jitted = self.ctrl.jitted() if hasattr(self.ctrl, "jitted") else jax.jit(self.ctrl.step)
+            jitted = self.ctrl.jitted()
             self._step = lambda carry, obs: jitted(policy.params, carry, obs)
         self.carry = None
         self.reset()
