@@ -9,6 +9,10 @@ Implementations (each timed as jit(grad) of sum(attention(q, k, v) * w), median 
   cudnn         jax.nn.dot_product_attention(implementation="cudnn"): no dropout; bf16, unmasked
   pallas        actjax.model.flash_attention with dropout 0.1 (its hash masks)
   pallas_nodrop the same kernels without dropout
+  pallas_kf     pallas with the dk/dv kernel that holds its tiles keys × queries
+                (flash_attention._dkdv_kernel_keys_first) at every length
+  pallas_qf     pallas with the queries × keys dk/dv kernel at every length (pallas takes the
+                keys-first one from flash_attention.KEYS_FIRST_MIN_QUERIES queries on)
   pallas@R,I,W,S the pallas row with another tiling (flash_attention.Tiling: rows per program,
                 rows per loop step, Triton warps, pipeline stages), one per --tilings entry:
     python bench/attention_kernels.py --shapes encoder --impls pallas --tilings 64,64,4,2 128,64,8,2
@@ -28,6 +32,7 @@ import sys
 import time
 import types
 from pathlib import Path
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -71,7 +76,7 @@ def implementations(dtype, tilings=()):
                                                       tiling=tiling)
 
     return {"xla": xla, "xla_nodrop": xla_nodrop, "cudnn": cudnn, "pallas": pallas,
-            "pallas_nodrop": pallas_nodrop,
+            "pallas_nodrop": pallas_nodrop, "pallas_kf": pallas, "pallas_qf": pallas,  # under KERNEL_SWAPS
             **{f"pallas@{','.join(map(str, t))}": tiled(t) for t in tilings}}
 
 
@@ -86,6 +91,11 @@ def reference(rate: float, dtype=jnp.float32):
         with jax.default_matmul_precision(precision):
             return fa.reference(q, k, v, mask, rate=rate, seed=fa.seed_words(key))
     return f
+
+
+# Rows that are another impl's function traced with one of flash_attention's kernels swapped (the
+# backward reads fa.BACKWARD when jit traces it).
+KERNEL_SWAPS = {"pallas_kf": {"dkdv": fa._dkdv_kernel_keys_first}, "pallas_qf": {"dkdv": fa._dkdv_kernel}}
 
 
 def loss_and_grads(f):
@@ -192,7 +202,8 @@ def main() -> None:
                 try:
                     fn = loss_and_grads(impls[name])
                     t0 = time.perf_counter()
-                    fn = fn.trace(*call).lower().compile()
+                    with mock.patch.dict(fa.BACKWARD, KERNEL_SWAPS.get(name, {})):
+                        fn = fn.trace(*call).lower().compile()
                     row["compile_s"] = round(time.perf_counter() - t0, 2)
                     row["ms"] = round(time_call(fn, call, args.steps), 3)
                     if name.startswith("pallas"):

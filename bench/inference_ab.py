@@ -3,13 +3,17 @@
     taskset -c 0,1 python bench/inference_ab.py --compute-dtype bfloat16 \
         --xla-flags=--xla_cpu_experimental_onednn_fusion_type=dot
 
-  old     the decoder's first self-attention spelled out per query (before the fold)
-  fold    the code as it is: `DecoderLayer` takes ACT's zero queries as one (1, 1, D) row and
-          computes that self-attention as the values' projection
-          (`MultiHeadAttention.of_uniform_values`); weights passed as arguments
-  frozen  the same with the weights compiled in as constants (`Policy(freeze=True)`, hw.deploy's
-          and actjax.serve's default): XLA evaluates what depends on the weights alone at compile
-          time
+  old          the decoder's first self-attention spelled out per query (before the fold)
+  fold         `DecoderLayer` takes ACT's zero queries as one (1, 1, D) row and computes that
+               self-attention as the values' projection (`MultiHeadAttention.of_uniform_values`);
+               weights passed as arguments; the span shortcut off
+  span         the code as it is: with a short memory (a state-only chunk) the first layer's
+               cross-attention and linear1 also run in the span of 1 + H·Lk rows
+               (`DecoderLayer._cross_in_span`)
+  frozen_fold  fold with the weights compiled in as constants (`Policy(freeze=True)`, hw.deploy's
+               and actjax.serve's default): XLA evaluates what depends on the weights alone at
+               compile time
+  frozen       the code as it is, weights compiled in
 The programs are compiled here and timed in alternating rounds, so load and clock drift fall on
 all; prints XLA's FLOP count of each, the largest chunk difference from "old", and the medians.
 """
@@ -62,9 +66,14 @@ def main() -> None:
 
     params = policy.params
     programs = {}
-    for name, impl, frozen in (("old", full_self_attention, False), ("fold", transformer.DecoderLayer._self_attention, False),
-                               ("frozen", transformer.DecoderLayer._self_attention, True)):
-        with mock.patch.object(transformer.DecoderLayer, "_self_attention", impl):
+    layer = transformer.DecoderLayer
+    no_span = lambda *a: False  # noqa: E731
+    for name, impl, spans, frozen in (("old", full_self_attention, no_span, False),
+                                      ("fold", layer._self_attention, no_span, False),
+                                      ("span", layer._self_attention, layer._spans, False),
+                                      ("frozen_fold", layer._self_attention, no_span, True),
+                                      ("frozen", layer._self_attention, layer._spans, True)):
+        with mock.patch.object(layer, "_self_attention", impl), mock.patch.object(layer, "_spans", spans):
             # a new function each time: jax.jit(policy.chunk_fn) would reuse the first trace
             if frozen:
                 compiled = jax.jit(lambda o: policy.chunk_fn(params, o)).lower(obs).compile()
@@ -73,7 +82,7 @@ def main() -> None:
         programs[name] = (lambda o, c=compiled: c(o)) if frozen else (lambda o, c=compiled: c(params, o))
         print(f"{name}: {(compiled_flops(compiled) or 0.0) / 1e9:.3f} GFLOP (XLA's count)", flush=True)
     chunks = {name: np.asarray(f(obs)) for name, f in programs.items()}
-    for name in ("fold", "frozen"):
+    for name in list(programs)[1:]:
         print(f"max |{name} - old| {np.abs(chunks[name] - chunks['old']).max():.2e} of {np.abs(chunks['old']).max():.2f}")
     times = {name: [] for name in programs}
     for r in range(args.rounds):
@@ -87,9 +96,9 @@ def main() -> None:
                 times[name].append(time.perf_counter() - t0)
     for name, t in times.items():
         ms = 1e3 * np.asarray(t)
-        print(f"{name:6s} median {np.median(ms):.2f} ms  p10 {np.percentile(ms, 10):.2f}  min {ms.min():.2f}  "
+        print(f"{name:11s} median {np.median(ms):.2f} ms  p10 {np.percentile(ms, 10):.2f}  min {ms.min():.2f}  "
               f"({len(ms)} calls)")
-    for name in ("fold", "frozen"):
+    for name in list(programs)[1:]:
         print(f"{name} / old (medians): {np.median(times[name]) / np.median(times['old']):.2f}")
 
 

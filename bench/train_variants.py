@@ -42,6 +42,12 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
                     rows per program, rows per loop step, Triton warps, stages), for both dtypes;
                     with flash, e.g. lerobot_arch+flash+tile128_64_8_2. The same sums in
                     another order
+  dkdv_keys_first   with flash: the dk/dv kernel that holds every tile keys × queries
+                    (flash_attention._dkdv_kernel_keys_first: no transposed register tiles) at
+                    every length; flash's default takes it from 512 queries on (the encoder's
+                    902; it was slower for the decoder's 100). The same sums
+  dkdv_queries_first with flash: the queries × keys dk/dv kernel at every length (flash's
+                    default before 2026-12-25). The same sums
   rbg               dropout bits from XLA's RngBitGenerator (`jax_default_prng_impl=rbg`)
                     instead of threefry
 Dropout on the CPU (the small sim configs: --config foam_stop_act_o_tau --batch 32 --dtype float32);
@@ -259,6 +265,14 @@ def fused_every_use():
                              lambda key, p, shape: dropout.keep_mask(key, p, shape).astype(np.float32))
 
 
+def dkdv_keys_first():
+    return mock.patch.dict(flash_attention.BACKWARD, {"dkdv": flash_attention._dkdv_kernel_keys_first})
+
+
+def dkdv_queries_first():
+    return mock.patch.dict(flash_attention.BACKWARD, {"dkdv": flash_attention._dkdv_kernel})
+
+
 def no_dropout():
     return mock.patch.object(transformer, "dropout", lambda x, rate, keys: x)
 
@@ -285,6 +299,8 @@ VARIANTS = {
     "fold_bn": Variant(fold_bn, True),
     "flash": Variant(contextlib.nullcontext, False, model={"attention": "flash"}),
     "lerobot_arch": Variant(contextlib.nullcontext, False, model={"n_decoder_layers": 1}, own_flops=True),
+    "dkdv_keys_first": Variant(dkdv_keys_first, True),
+    "dkdv_queries_first": Variant(dkdv_queries_first, True),
     "rbg": Variant(rbg, False),
     "bernoulli_dropout": Variant(bernoulli_dropout, True),  # the same masks as the default
     "fused_every_use": Variant(fused_every_use, True),

@@ -22,6 +22,12 @@ import pytest
 import sim  # noqa: F401  (sets XLA_FLAGS before any test runs a jax computation)
 from actjax import compile_cache
 
+# The suite compiles far more than it computes: LLVM at -O0 halves XLA:CPU's compile time (a tiny
+# train step 13 -> 7 s, the study chain of tests/sim/test_experiment.py 173 -> 121 s on a 2-core
+# EPYC) for kernels that tiny configs barely feel. The commands the tests start inherit it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
 _CACHE = pytest.StashKey[Path]()
 
 

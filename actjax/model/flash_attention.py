@@ -226,6 +226,62 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
+def _dkdv_kernel_keys_first(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref,
+                            *, scale, rate, lq, lk, inner):
+    """`_dkdv_kernel` with every tile held keys × queries (the scores as k·qᵀ, as in Triton's
+    fused-attention tutorial): dv and dk take the weights and their gradient as they come out of
+    the dots instead of transposing (rows × inner) register tiles; the loaded q and dO are the
+    operands transposed."""
+    j = pl.program_id(0)
+    bk, d = k_ref.shape
+    k, v = k_ref[...], v_ref[...]
+    valid = valid_ref[...] > 0
+    (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
+    cols = (j * bk + jnp.arange(bk)).astype(jnp.uint32)
+    threshold = _threshold(rate)
+
+    def body(i, carry):
+        dk, dv = carry
+        rows = pl.ds(i * inner, inner)
+        q, do, lse, delta = q_ref[rows, :], do_ref[rows, :], lse_ref[rows], delta_ref[rows]
+        s = plgpu.dot(k, q, trans_b=True) * (scale * _LOG2E)  # (bk, inner), log2 units
+        p = jnp.exp2(jnp.where(valid[:, None], s, _MASKED) - lse[None, :])
+        dp = plgpu.dot(v, do, trans_b=True)
+        if rate > 0.0:
+            keep = _keep(seed0, seed1, _row_counters(head, lk, i * inner + jnp.arange(inner))[None, :] + cols[:, None],
+                         threshold)
+            p_dropped = jnp.where(keep, p * (1.0 / (1.0 - rate)), 0.0)
+            dp = jnp.where(keep, dp * (1.0 / (1.0 - rate)), 0.0)
+        else:
+            p_dropped = p
+        ds = p * (dp - delta[None, :]) * scale
+        dv = dv + plgpu.dot(p_dropped.astype(do.dtype), do)
+        dk = dk + plgpu.dot(ds.astype(q.dtype), q)
+        return dk, dv
+
+    zeros = jnp.zeros((bk, d), jnp.float32)
+    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // inner, body, (zeros, zeros))
+    dk_ref[...] = dk.astype(dk_ref.dtype)
+    dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+# Queries from which the keys-first dk/dv kernel is the faster (H100, bench/attention_kernels.py's
+# pallas_kf row, bench/RESULTS.md): the encoder's 902 tokens 11-14 % faster in both dtypes, the
+# decoder's 100 queries on 902 keys 4-45 % slower.
+KEYS_FIRST_MIN_QUERIES = 512
+
+
+def _dkdv_by_length(*refs, **static):
+    """`_dkdv_kernel_keys_first` over long query sequences, else `_dkdv_kernel` (refs[1] is q, the
+    whole padded query sequence of the program's head)."""
+    long = refs[1].shape[0] >= KEYS_FIRST_MIN_QUERIES
+    return (_dkdv_kernel_keys_first if long else _dkdv_kernel)(*refs, **static)
+
+
+# The kernel that computes dk and dv (bench/train_variants.py's dkdv_* variants swap it).
+BACKWARD = {"dkdv": _dkdv_by_length}
+
+
 def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dq_ref, *,
                scale, rate, lq, lk, inner):
     i = pl.program_id(0)
@@ -312,7 +368,7 @@ def _attention_bwd(scale, rate, lq, lk, interpret, tiling, residuals, do):
     static = dict(scale=scale, rate=rate, lq=lq, lk=lk)
     rows = tiling.rows
     dk, dv = _call(
-        _dkdv_kernel, (lk_pad // rows, b, h),
+        BACKWARD["dkdv"], (lk_pad // rows, b, h),
         [_SEED_SPEC, _seq_spec(None, lq_pad, d), _seq_spec(rows, lk_pad, d), _seq_spec(rows, lk_pad, d),
          _valid_spec(rows, lk_pad), _seq_spec(None, lq_pad, d), _row_spec(None, lq_pad), _row_spec(None, lq_pad)],
         [_seq_spec(rows, lk_pad, d), _seq_spec(rows, lk_pad, d)],

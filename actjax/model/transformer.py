@@ -101,6 +101,28 @@ class MultiHeadAttention(nnx.Module):
         cd = self.q_proj.dtype or jnp.float32
         return self.out_proj(self.v_proj(x).astype(cd))
 
+    def span(self, q, k, v, mask=None):
+        """`__call__` without dropout, as `coef @ basis + out_proj.bias`: `coef` (B, Lq, H·Lk) the
+        attention weights, `basis` (B, H·Lk, D) each key's value through its head's rows of
+        out_proj. The same function reassociated; for a short memory (a state-only chunk's 3
+        tokens) the basis has fewer rows than there are queries, so out_proj runs on H·Lk rows
+        instead of Lq, and every output lies in their span (what `DecoderLayer` exploits)."""
+        b, lk, d = k.shape
+        lq, h = q.shape[1], self.n_heads
+        cd = self.q_proj.dtype or jnp.float32
+        q, k, v = (p(x).reshape(x.shape[0], x.shape[1], h, d // h).astype(cd)
+                   for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
+        q = jnp.broadcast_to(q, (b, *q.shape[1:]))
+        logits = jnp.einsum("bqhe,bkhe->bqhk", q, k, preferred_element_type=jnp.float32) / math.sqrt(d // h)
+        if mask is not None:
+            logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+        coef = jax.nn.softmax(logits, axis=-1).reshape(b, lq, h * lk)
+        # in float32: H·Lk rows cost nothing, and XLA:CPU's fallback dot (without YNNPACK) has no
+        # bf16 x bf16 -> f32 batched kernel
+        w_out = self.out_proj.kernel[...].astype(jnp.float32).reshape(h, d // h, d)
+        basis = jnp.einsum("bkhe,hed->bhkd", v.astype(jnp.float32), w_out)
+        return coef, basis.reshape(b, h * lk, d)
+
     def attend(self, q, k, v, mask, keys: Keys | None):
         """softmax(q k^T / sqrt(d_head)) v per head, dropout on the weights: (B, L, H, d_head) in and out."""
         cd = q.dtype
@@ -196,6 +218,41 @@ class DecoderLayer(nnx.Module):
         hidden = dropout(jax.nn.relu(self.linear1(x)), self.dropout_rate, keys)
         return self.linear2(hidden)
 
+    def _spans(self, x, memory, query_pos, keys) -> bool:
+        """Whether the cross-attention's outputs lie in a span smaller than the queries: at
+        inference (no dropout) with one input for every query (the zero queries' first layer) and
+        a short memory, 1 + H·Lk < Lq."""
+        return (keys is None and x.shape[:2] == (1, 1)
+                and 1 + self.multihead_attn.n_heads * memory.shape[1] < query_pos.shape[1])
+
+    def _cross_in_span(self, residual, queries, norm, memory, query_pos, memory_pos):
+        """(y = residual + cross-attention of `queries`, linear1(norm(y))) for inputs (1, 1, D)
+        shared by every query, computed in the span of the cross-attention's basis.
+
+        Every query's sum y = x + bias + coef·basis is one combination A·R of the 1 + H·Lk rows R =
+        [x + bias, basis] (A = [1, coef]); centring is linear, so y - mean(y) = A·(R - mean(R)),
+        and LayerNorm's only per-query term is 1/σ(y). So linear1(norm(y)) =
+        (A·((R - mean(R))·γ)·W1) / σ(y) + β·W1 + b1: W1 multiplies 1 + H·Lk rows instead of Lq (25
+        against 100 in a state-only paper chunk, where linear1 was a third of the FLOPs). The same
+        function to rounding (tests/actjax/test_model.py)."""
+        coef, basis = self.multihead_attn.span(_with_pos(queries, query_pos), _with_pos(memory, memory_pos), memory)
+        b = basis.shape[0]
+        bias = self.multihead_attn.out_proj.bias[...]
+        rows = jnp.concatenate([jnp.broadcast_to((residual + bias).astype(jnp.float32), (b, 1, basis.shape[-1])),
+                                basis], 1)
+        mix = jnp.concatenate([jnp.ones((*coef.shape[:2], 1), coef.dtype), coef], -1)
+        y = jnp.einsum("bqm,bmd->bqd", mix, rows)
+        mean = y.mean(-1, keepdims=True)
+        inv_sigma = jax.lax.rsqrt(jnp.maximum((y * y).mean(-1, keepdims=True) - mean * mean, 0.0) + norm.epsilon)
+        centred = (rows - rows.mean(-1, keepdims=True)) * norm.scale[...]
+        lin = self.linear1
+        cd = lin.dtype or jnp.float32
+        w1 = lin.kernel[...].astype(cd)
+        products = jnp.dot(centred.astype(cd), w1, preferred_element_type=jnp.float32)
+        offset = jnp.dot(norm.bias[...].astype(cd), w1, preferred_element_type=jnp.float32) + lin.bias[...]
+        hidden = jnp.einsum("bqm,bmf->bqf", mix, products) * inv_sigma + offset
+        return y, hidden.astype(dot_output_dtype(cd) or cd)
+
     def _self_attention(self, x, query_pos, keys):
         if x.shape[:2] == (1, 1) and keys is None:  # one input for every query (see __call__)
             return self.self_attn.of_uniform_values(x)
@@ -207,11 +264,15 @@ class DecoderLayer(nnx.Module):
         query and batch element, as ACT's zero queries are in the first layer at inference. Then
         the self-attention attends over equal values and is their projection: computed once
         instead of per query and batch element (≈ a fifth of a state-only chunk's FLOPs), the
-        same function to rounding. query_pos (B or 1, Lq, D)."""
+        same function to rounding; with a short memory the cross-attention and linear1 then run
+        in the span of a few rows (`_cross_in_span`). query_pos (B or 1, Lq, D)."""
         r = self.dropout_rate
         if self.pre_norm:
             y = self.norm1(x)
             x = x + dropout(self._self_attention(y, query_pos, keys), r, keys)
+            if self._spans(x, memory, query_pos, keys):
+                x, hidden = self._cross_in_span(x, self.norm2(x), self.norm3, memory, query_pos, memory_pos)
+                return x + self.linear2(jax.nn.relu(hidden))
             y = self.norm2(x)
             x = x + dropout(
                 self.multihead_attn(_with_pos(y, query_pos), _with_pos(memory, memory_pos), memory, None, keys),
@@ -220,6 +281,10 @@ class DecoderLayer(nnx.Module):
             x = x + dropout(self._ff(self.norm3(x), keys), r, keys)
             return x
         x = self.norm1(x + dropout(self._self_attention(x, query_pos, keys), r, keys))
+        if self._spans(x, memory, query_pos, keys):
+            y, hidden = self._cross_in_span(x, x, self.norm2, memory, query_pos, memory_pos)
+            x = self.norm2(y)
+            return self.norm3(x + self.linear2(jax.nn.relu(hidden)))
         cross = self.multihead_attn(_with_pos(x, query_pos), _with_pos(memory, memory_pos), memory, None, keys)
         x = self.norm2(x + dropout(cross, r, keys))
         x = self.norm3(x + dropout(self._ff(x, keys), r, keys))

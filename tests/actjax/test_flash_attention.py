@@ -1,6 +1,7 @@
 """The Pallas attention kernels (run by Pallas's interpreter here) against the attention they fuse."""
 
 import types
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -23,11 +24,13 @@ def _value_and_grads(f, q, k, v):
     return jax.value_and_grad(lambda q, k, v: (f(q, k, v) * w).sum(), argnums=(0, 1, 2))(q, k, v)
 
 
+@pytest.mark.parametrize("dkdv", [fa._dkdv_kernel, fa._dkdv_kernel_keys_first])  # (BACKWARD picks by length)
 @pytest.mark.parametrize(("rate", "tiling"), [(0.0, None), (0.3, None), (0.3, fa.Tiling(32, 16, 8, 3))])
-def test_kernels_match_the_same_masked_dropped_softmax(rate, tiling):
+def test_kernels_match_the_same_masked_dropped_softmax(rate, tiling, dkdv, monkeypatch):
     """Lengths that are no multiple of the tiles (70 queries on 90 keys), padded keys masked per
-    batch row, dropout on, the default tiling or programs and loop steps of other sizes: output
-    and all three gradients are XLA's to rounding."""
+    batch row, dropout on, the default tiling or programs and loop steps of other sizes, either
+    dk/dv kernel: output and all three gradients are XLA's to rounding."""
+    monkeypatch.setitem(fa.BACKWARD, "dkdv", dkdv)
     q, k, v, mask, seed = _inputs()
     out = fa.attention(q, k, v, mask, rate=rate, seed=seed, interpret=True, tiling=tiling)
     ref = fa.reference(q, k, v, mask, rate=rate, seed=seed)
@@ -37,6 +40,24 @@ def test_kernels_match_the_same_masked_dropped_softmax(rate, tiling):
                                     fa.reference))
     np.testing.assert_allclose(lo, lr, rtol=1e-5)
     for a, r in zip(go, gr, strict=True):
+        np.testing.assert_allclose(a, r, atol=2e-5 * float(jnp.abs(r).max()))
+
+
+def test_long_query_sequences_take_the_keys_first_dkdv_kernel():
+    """From KEYS_FIRST_MIN_QUERIES queries on (the encoder's 902 tokens) the default backward
+    computes dk and dv keys × queries; the gradients are still XLA's."""
+    calls, keys_first = [], fa._dkdv_kernel_keys_first
+
+    def spy(*refs, **static):
+        calls.append(refs[1].shape[0])
+        return keys_first(*refs, **static)
+
+    q, k, v, mask, seed = _inputs(b=1, lq=fa.KEYS_FIRST_MIN_QUERIES + 8, lk=20, h=1)
+    with mock.patch.object(fa, "_dkdv_kernel_keys_first", spy):
+        (_, got), (_, want) = (_value_and_grads(lambda q, k, v, f=f: f(q, k, v, mask, rate=0.3, seed=seed), q, k, v)
+                               for f in (lambda *a, **kw: fa.attention(*a, **kw, interpret=True), fa.reference))
+    assert calls and min(calls) >= fa.KEYS_FIRST_MIN_QUERIES
+    for a, r in zip(got, want, strict=True):
         np.testing.assert_allclose(a, r, atol=2e-5 * float(jnp.abs(r).max()))
 
 

@@ -231,6 +231,31 @@ def test_decoder_computes_the_zero_queries_self_attention_once_at_inference(pre_
     np.testing.assert_allclose(folded, full, atol=1e-5)
 
 
+@pytest.mark.parametrize("pre_norm", [False, True])
+def test_decoder_runs_a_short_memorys_cross_attention_and_ffn_in_their_span(pre_norm):
+    """With a memory of Lk tokens, the first layer's cross-attention outputs over the shared
+    zero-query input lie in the span of 1 + H·Lk rows, and so does linear1 of their LayerNorm up
+    to one scale per query: with fewer rows than queries the layer computes there (a state-only
+    chunk). Same chunk as the per-query path to rounding; random biases and LayerNorm affines."""
+    b, lq, lk, d, h = 3, 20, 3, 32, 4  # 1 + 4 * 3 = 13 rows < 20 queries
+    decoder = transformer.Decoder(2, d, 64, h, 0.1, pre_norm, None, nnx.Rngs(0))
+    graph, params = nnx.split(decoder)
+    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(x.size), x.shape), params)
+    decoder = nnx.merge(graph, params)
+    ks = jax.random.split(KEY, 3)
+    memory = jax.random.normal(ks[0], (b, lk, d))
+    memory_pos = jax.random.normal(ks[1], (1, lk, d))
+    query_pos = jax.random.normal(ks[2], (1, lq, d))
+    full = decoder(jnp.zeros((b, lq, d)), memory, jnp.broadcast_to(query_pos, (b, lq, d)), memory_pos, 2)
+    with mock.patch.object(transformer.MultiHeadAttention, "span", autospec=True,
+                           side_effect=transformer.MultiHeadAttention.span) as spy:
+        spanned = decoder(jnp.zeros((1, 1, d)), memory, query_pos, memory_pos, 2)
+        decoder(jnp.zeros((1, 1, d)), jnp.concatenate([memory] * 2, 1), query_pos, jnp.concatenate([memory_pos] * 2, 1), 2)
+    assert spy.call_count == 1  # the first layer of the 3-token memory only: 1 + 4 * 6 rows > 20 queries
+    assert spanned.shape == (b, lq, d)
+    np.testing.assert_allclose(spanned, full, atol=1e-5)
+
+
 def test_dropout_and_latent_sampling_follow_the_key(build, tiny):
     cfg = tiny().model
     built = build(cfg)
