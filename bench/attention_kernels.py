@@ -12,7 +12,7 @@ Implementations (each timed as jit(grad) of sum(attention(q, k, v) * w), median 
   pallas_kf     pallas with the dk/dv kernel that holds its tiles keys × queries
                 (flash_attention._dkdv_kernel_keys_first) at every length
   pallas_qf     pallas with the queries × keys dk/dv kernel at every length (pallas takes the
-                keys-first one from flash_attention.KEYS_FIRST_MIN_QUERIES queries on)
+                keys-first one in float32 from flash_attention.KEYS_FIRST_MIN_QUERIES queries on)
   pallas@R,I,W,S the pallas row with another tiling (flash_attention.Tiling: rows per program,
                 rows per loop step, Triton warps, pipeline stages), one per --tilings entry:
     python bench/attention_kernels.py --shapes encoder --impls pallas --tilings 64,64,4,2 128,64,8,2

@@ -265,16 +265,18 @@ def _dkdv_kernel_keys_first(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, ls
     dv_ref[...] = dv.astype(dv_ref.dtype)
 
 
-# Queries from which the keys-first dk/dv kernel is the faster (H100, bench/attention_kernels.py's
-# pallas_kf row, bench/RESULTS.md): the encoder's 902 tokens 11-14 % faster in both dtypes, the
-# decoder's 100 queries on 902 keys 4-45 % slower.
-KEYS_FIRST_MIN_QUERIES = 512
+# Per dtype, the queries from which the keys-first dk/dv kernel is used (H100, bench/RESULTS.md):
+# alone it is 11-14 % faster over the encoder's 902 tokens in both dtypes and 4-45 % slower for the
+# decoder's 100 queries on 902 keys; from 512 queries on, the float32 train step gains 1.5-2 %,
+# the bf16 one nothing (0.5-0.9 % slower, inside the spread), so bf16 keeps the other kernel.
+KEYS_FIRST_MIN_QUERIES = {jnp.dtype(jnp.float32): 512}
 
 
 def _dkdv_by_length(*refs, **static):
     """`_dkdv_kernel_keys_first` over long query sequences, else `_dkdv_kernel` (refs[1] is q, the
     whole padded query sequence of the program's head)."""
-    long = refs[1].shape[0] >= KEYS_FIRST_MIN_QUERIES
+    q = refs[1]
+    long = q.shape[0] >= KEYS_FIRST_MIN_QUERIES.get(jnp.dtype(q.dtype), math.inf)
     return (_dkdv_kernel_keys_first if long else _dkdv_kernel)(*refs, **static)
 
 

@@ -44,19 +44,20 @@ def test_kernels_match_the_same_masked_dropped_softmax(rate, tiling, dkdv, monke
 
 
 def test_long_query_sequences_take_the_keys_first_dkdv_kernel():
-    """From KEYS_FIRST_MIN_QUERIES queries on (the encoder's 902 tokens) the default backward
-    computes dk and dv keys × queries; the gradients are still XLA's."""
+    """In float32, from KEYS_FIRST_MIN_QUERIES queries on (the encoder's 902 tokens), the default
+    backward computes dk and dv keys × queries; the gradients are still XLA's."""
     calls, keys_first = [], fa._dkdv_kernel_keys_first
 
     def spy(*refs, **static):
         calls.append(refs[1].shape[0])
         return keys_first(*refs, **static)
 
-    q, k, v, mask, seed = _inputs(b=1, lq=fa.KEYS_FIRST_MIN_QUERIES + 8, lk=20, h=1)
+    long = fa.KEYS_FIRST_MIN_QUERIES[jnp.dtype(jnp.float32)]
+    q, k, v, mask, seed = _inputs(b=1, lq=long + 8, lk=20, h=1)
     with mock.patch.object(fa, "_dkdv_kernel_keys_first", spy):
         (_, got), (_, want) = (_value_and_grads(lambda q, k, v, f=f: f(q, k, v, mask, rate=0.3, seed=seed), q, k, v)
                                for f in (lambda *a, **kw: fa.attention(*a, **kw, interpret=True), fa.reference))
-    assert calls and min(calls) >= fa.KEYS_FIRST_MIN_QUERIES
+    assert calls and min(calls) >= long
     for a, r in zip(got, want, strict=True):
         np.testing.assert_allclose(a, r, atol=2e-5 * float(jnp.abs(r).max()))
 
