@@ -207,14 +207,11 @@ def test_decoder_output_first_ignores_later_layers(build, tiny):
         assert (not np.allclose(a, b, atol=1e-6)) == affected, mode
 
 
-@pytest.mark.parametrize("pre_norm", [False, True])
-def test_decoder_computes_the_zero_queries_self_attention_once_at_inference(pre_norm):
-    """At inference the decoder takes ACT's zero queries as one (1, 1, D) row: its first
-    self-attention, over equal values, is then their projection (no attention weights). The
-    chunk is the one the full (B, Lq, D) zero queries give, to rounding; random biases, so the
-    shortcut cannot pass by every value being zero."""
-    b, lq, lk, d = 3, 10, 5, 32
-    decoder = transformer.Decoder(2, d, 64, 4, 0.1, pre_norm, None, nnx.Rngs(0))
+def _random_decoder(pre_norm, b, lq, lk, d, heads):
+    """A 2-layer decoder with random parameters (biases and LayerNorm affines too, so no shortcut
+    passes by a value being zero), a random memory and positions, and its output for the full
+    (B, Lq, D) zero queries: (decoder, memory, memory_pos, query_pos, full)."""
+    decoder = transformer.Decoder(2, d, 64, heads, 0.1, pre_norm, None, nnx.Rngs(0))
     graph, params = nnx.split(decoder)
     params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(x.size), x.shape), params)
     decoder = nnx.merge(graph, params)
@@ -223,6 +220,17 @@ def test_decoder_computes_the_zero_queries_self_attention_once_at_inference(pre_
     memory_pos = jax.random.normal(ks[1], (1, lk, d))
     query_pos = jax.random.normal(ks[2], (1, lq, d))
     full = decoder(jnp.zeros((b, lq, d)), memory, jnp.broadcast_to(query_pos, (b, lq, d)), memory_pos, 2)
+    return decoder, memory, memory_pos, query_pos, full
+
+
+@pytest.mark.parametrize("pre_norm", [False, True])
+def test_decoder_computes_the_zero_queries_self_attention_once_at_inference(pre_norm):
+    """At inference the decoder takes ACT's zero queries as one (1, 1, D) row: its first
+    self-attention, over equal values, is then their projection (no attention weights). The
+    chunk is the one the full (B, Lq, D) zero queries give, to rounding; random biases, so the
+    shortcut cannot pass by every value being zero."""
+    b, lq, lk, d = 3, 10, 5, 32  # 1 + 4 * 5 rows > 10 queries: no span shortcut
+    decoder, memory, memory_pos, query_pos, full = _random_decoder(pre_norm, b, lq, lk, d, heads=4)
     with mock.patch.object(transformer.MultiHeadAttention, "of_uniform_values", autospec=True,
                            side_effect=transformer.MultiHeadAttention.of_uniform_values) as spy:
         folded = decoder(jnp.zeros((1, 1, d)), memory, query_pos, memory_pos, 2)
@@ -237,16 +245,8 @@ def test_decoder_runs_a_short_memorys_cross_attention_and_ffn_in_their_span(pre_
     zero-query input lie in the span of 1 + H·Lk rows, and so does linear1 of their LayerNorm up
     to one scale per query: with fewer rows than queries the layer computes there (a state-only
     chunk). Same chunk as the per-query path to rounding; random biases and LayerNorm affines."""
-    b, lq, lk, d, h = 3, 20, 3, 32, 4  # 1 + 4 * 3 = 13 rows < 20 queries
-    decoder = transformer.Decoder(2, d, 64, h, 0.1, pre_norm, None, nnx.Rngs(0))
-    graph, params = nnx.split(decoder)
-    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(x.size), x.shape), params)
-    decoder = nnx.merge(graph, params)
-    ks = jax.random.split(KEY, 3)
-    memory = jax.random.normal(ks[0], (b, lk, d))
-    memory_pos = jax.random.normal(ks[1], (1, lk, d))
-    query_pos = jax.random.normal(ks[2], (1, lq, d))
-    full = decoder(jnp.zeros((b, lq, d)), memory, jnp.broadcast_to(query_pos, (b, lq, d)), memory_pos, 2)
+    b, lq, lk, d = 3, 20, 3, 32  # 1 + 4 * 3 = 13 rows < 20 queries
+    decoder, memory, memory_pos, query_pos, full = _random_decoder(pre_norm, b, lq, lk, d, heads=4)
     with mock.patch.object(transformer.MultiHeadAttention, "span", autospec=True,
                            side_effect=transformer.MultiHeadAttention.span) as spy:
         spanned = decoder(jnp.zeros((1, 1, d)), memory, query_pos, memory_pos, 2)
