@@ -145,12 +145,15 @@ def _row_counters(head_offset, lk: int, rows):
     return (head_offset + rows.astype(jnp.uint32)) * np.uint32(lk)
 
 
-def _tile_keep(seed0, seed1, row_counters, cols, rate: float):
+def _tile_keep(seed0, seed1, row_counters, cols, rate: float, keys_first: bool = False):
     """Keep mask of one tile (None without dropout): rows' flat counters (`_row_counters`)
-    plus the tile's column indices, the same in the forward and both backward kernels."""
+    plus the tile's column indices, the same in the forward and all backward kernels; rows ×
+    columns, or columns × rows with `keys_first`."""
     if rate == 0.0:
         return None
-    return _keep(seed0, seed1, row_counters[:, None] + cols.astype(jnp.uint32)[None, :], _threshold(rate))
+    rows, cols = row_counters, cols.astype(jnp.uint32)
+    counters = cols[:, None] + rows[None, :] if keys_first else rows[:, None] + cols[None, :]
+    return _keep(seed0, seed1, counters, _threshold(rate))
 
 
 def _scores(q, k, valid, scale):
@@ -192,17 +195,24 @@ def _forward_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, o_ref, lse_ref, *,
 def _grad_terms(q, k, v, do, lse, delta, valid, keep, scale, rate):
     """(dropped weights, d logits) of one tile, recomputed from the saved log-sum-exp."""
     p = jnp.exp2(_scores(q, k, valid, scale) - lse[:, None])
-    dp = plgpu.dot(do, v.T)
+    return _dropped_and_dlogits(p, plgpu.dot(do, v.T), delta[:, None], keep, scale, rate)
+
+
+def _dropped_and_dlogits(p, dp, delta, keep, scale, rate):
+    """(dropped weights, d logits) of a tile from its weights p, dP = dO·Vᵀ and delta (broadcast
+    like them), in either orientation: ds = p (dP_dropped - delta) scale."""
     if keep is not None:
-        p_dropped = jnp.where(keep, p * (1.0 / (1.0 - rate)), 0.0)
         dp = jnp.where(keep, dp * (1.0 / (1.0 - rate)), 0.0)
-    else:
-        p_dropped = p
-    return p_dropped, p * (dp - delta[:, None]) * scale
+        return jnp.where(keep, p * (1.0 / (1.0 - rate)), 0.0), p * (dp - delta) * scale
+    return p, p * (dp - delta) * scale
 
 
 def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *,
-                 scale, rate, lq, lk, inner):
+                 scale, rate, lq, lk, inner, keys_first: bool = False):
+    """dk and dv of one block of keys, looping over the queries. `keys_first` holds every tile
+    keys × queries (the scores as k·qᵀ, as in Triton's fused-attention tutorial): dv and dk then
+    take the weights and their gradient as the dots produce them instead of transposing
+    (rows × inner) register tiles, and the loaded q and dO are the operands transposed."""
     j = pl.program_id(0)
     bk, d = k_ref.shape
     k, v = k_ref[...], v_ref[...]
@@ -213,56 +223,28 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
     def body(i, carry):
         dk, dv = carry
         rows = pl.ds(i * inner, inner)
-        q, do = q_ref[rows, :], do_ref[rows, :]
-        keep = _tile_keep(seed0, seed1, _row_counters(head, lk, i * inner + jnp.arange(inner)), cols, rate)
-        p_dropped, ds = _grad_terms(q, k, v, do, lse_ref[rows], delta_ref[rows], valid, keep, scale, rate)
-        dv = dv + plgpu.dot(p_dropped.astype(do.dtype).T, do)
-        dk = dk + plgpu.dot(ds.astype(q.dtype).T, q)
-        return dk, dv
-
-    zeros = jnp.zeros((bk, d), jnp.float32)
-    dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // inner, body, (zeros, zeros))
-    dk_ref[...] = dk.astype(dk_ref.dtype)
-    dv_ref[...] = dv.astype(dv_ref.dtype)
-
-
-def _dkdv_kernel_keys_first(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref,
-                            *, scale, rate, lq, lk, inner):
-    """`_dkdv_kernel` with every tile held keys × queries (the scores as k·qᵀ, as in Triton's
-    fused-attention tutorial): dv and dk take the weights and their gradient as they come out of
-    the dots instead of transposing (rows × inner) register tiles; the loaded q and dO are the
-    operands transposed."""
-    j = pl.program_id(0)
-    bk, d = k_ref.shape
-    k, v = k_ref[...], v_ref[...]
-    valid = valid_ref[...] > 0
-    (seed0, head), seed1 = _program_keys(seed_ref, lq), seed_ref[1]
-    cols = (j * bk + jnp.arange(bk)).astype(jnp.uint32)
-    threshold = _threshold(rate)
-
-    def body(i, carry):
-        dk, dv = carry
-        rows = pl.ds(i * inner, inner)
         q, do, lse, delta = q_ref[rows, :], do_ref[rows, :], lse_ref[rows], delta_ref[rows]
-        s = plgpu.dot(k, q, trans_b=True) * (scale * _LOG2E)  # (bk, inner), log2 units
-        p = jnp.exp2(jnp.where(valid[:, None], s, _MASKED) - lse[None, :])
-        dp = plgpu.dot(v, do, trans_b=True)
-        if rate > 0.0:
-            keep = _keep(seed0, seed1, _row_counters(head, lk, i * inner + jnp.arange(inner))[None, :] + cols[:, None],
-                         threshold)
-            p_dropped = jnp.where(keep, p * (1.0 / (1.0 - rate)), 0.0)
-            dp = jnp.where(keep, dp * (1.0 / (1.0 - rate)), 0.0)
-        else:
-            p_dropped = p
-        ds = p * (dp - delta[None, :]) * scale
-        dv = dv + plgpu.dot(p_dropped.astype(do.dtype), do)
-        dk = dk + plgpu.dot(ds.astype(q.dtype), q)
+        keep = _tile_keep(seed0, seed1, _row_counters(head, lk, i * inner + jnp.arange(inner)), cols, rate,
+                          keys_first=keys_first)
+        if keys_first:
+            s = plgpu.dot(k, q, trans_b=True) * (scale * _LOG2E)  # (bk, inner), log2 units
+            p = jnp.exp2(jnp.where(valid[:, None], s, _MASKED) - lse[None, :])
+            p_dropped, ds = _dropped_and_dlogits(p, plgpu.dot(v, do, trans_b=True), delta[None, :], keep, scale, rate)
+            p_dropped, ds = p_dropped.astype(do.dtype), ds.astype(q.dtype)
+        else:  # queries × keys tiles, cast then transposed
+            p_dropped, ds = _grad_terms(q, k, v, do, lse, delta, valid, keep, scale, rate)
+            p_dropped, ds = p_dropped.astype(do.dtype).T, ds.astype(q.dtype).T
+        dv = dv + plgpu.dot(p_dropped, do)
+        dk = dk + plgpu.dot(ds, q)
         return dk, dv
 
     zeros = jnp.zeros((bk, d), jnp.float32)
     dk, dv = jax.lax.fori_loop(0, q_ref.shape[0] // inner, body, (zeros, zeros))
     dk_ref[...] = dk.astype(dk_ref.dtype)
     dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+_dkdv_kernel_keys_first = functools.partial(_dkdv_kernel, keys_first=True)
 
 
 # Per dtype, the queries from which the keys-first dk/dv kernel is used (H100, bench/RESULTS.md):

@@ -63,6 +63,15 @@ def layer_norm(dim: int, rngs: nnx.Rngs):
     return nnx.LayerNorm(dim, epsilon=1e-5, dtype=jnp.float32, param_dtype=jnp.float32, rngs=rngs)
 
 
+def attention_weights(q, k, mask):
+    """softmax(q k^T / sqrt(d_head)) over the unmasked keys: (B, L, H, d_head) in, (B, H, Lq, Lk)
+    float32 out; mask (B, Lk) True = attend."""
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / math.sqrt(q.shape[-1])
+    if mask is not None:
+        logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+    return jax.nn.softmax(logits, axis=-1)
+
+
 class MultiHeadAttention(nnx.Module):
     def __init__(self, dim: int, n_heads: int, dropout_rate: float, dtype, rngs: nnx.Rngs, *,
                  kernel: AttentionKernel = "xla"):
@@ -79,19 +88,22 @@ class MultiHeadAttention(nnx.Module):
     def __call__(self, q, k, v, mask=None, keys: Keys | None = None):
         """q (B or 1, Lq, D), k/v (B, Lk, D); mask (B, Lk) True = attend. Queries of batch 1 are
         shared by the batch: projected once, then broadcast."""
+        b, lq, d = k.shape[0], q.shape[1], k.shape[2]
+        q, k, v = self._heads(q, k, v)
+        attend = {"xla": self.attend, "flash": self.attend_flash, "cudnn": self.attend_fused}[self.kernel]
+        return self.out_proj(attend(q, k, v, mask, keys).reshape(b, lq, d))
+
+    def _heads(self, q, k, v):
+        """The three projections split into heads, (B, L, H, d_head) in the compute dtype; queries
+        of batch 1 broadcast to k's batch."""
         b, _, d = k.shape
-        lq, h = q.shape[1], self.n_heads
-
-        def heads(x):
-            return x.reshape(x.shape[0], x.shape[1], h, d // h)
-
+        h = self.n_heads
         # both attention products in the compute dtype (f32 accumulation); projections may
         # return f32 on CPU (see actjax.model.precision)
         cd = self.q_proj.dtype or jnp.float32
-        q, k, v = (heads(p(x)).astype(cd) for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
-        q = jnp.broadcast_to(q, (b, *q.shape[1:]))
-        attend = {"xla": self.attend, "flash": self.attend_flash, "cudnn": self.attend_fused}[self.kernel]
-        return self.out_proj(attend(q, k, v, mask, keys).reshape(b, lq, d))
+        q, k, v = (p(x).reshape(x.shape[0], x.shape[1], h, d // h).astype(cd)
+                   for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
+        return jnp.broadcast_to(q, (b, *q.shape[1:])), k, v
 
     def of_uniform_values(self, x):
         """What any queries get from keys that all carry the same input `x` (..., D), without
@@ -109,14 +121,8 @@ class MultiHeadAttention(nnx.Module):
         instead of Lq, and every output lies in their span (what `DecoderLayer` exploits)."""
         b, lk, d = k.shape
         lq, h = q.shape[1], self.n_heads
-        cd = self.q_proj.dtype or jnp.float32
-        q, k, v = (p(x).reshape(x.shape[0], x.shape[1], h, d // h).astype(cd)
-                   for p, x in ((self.q_proj, q), (self.k_proj, k), (self.v_proj, v)))
-        q = jnp.broadcast_to(q, (b, *q.shape[1:]))
-        logits = jnp.einsum("bqhe,bkhe->bqhk", q, k, preferred_element_type=jnp.float32) / math.sqrt(d // h)
-        if mask is not None:
-            logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
-        coef = jax.nn.softmax(logits, axis=-1).reshape(b, lq, h * lk)
+        q, k, v = self._heads(q, k, v)
+        coef = attention_weights(q, k, mask).transpose(0, 2, 1, 3).reshape(b, lq, h * lk)
         # in float32: H·Lk rows cost nothing, and XLA:CPU's fallback dot (without YNNPACK) has no
         # bf16 x bf16 -> f32 batched kernel
         w_out = self.out_proj.kernel[...].astype(jnp.float32).reshape(h, d // h, d)
@@ -126,12 +132,7 @@ class MultiHeadAttention(nnx.Module):
     def attend(self, q, k, v, mask, keys: Keys | None):
         """softmax(q k^T / sqrt(d_head)) v per head, dropout on the weights: (B, L, H, d_head) in and out."""
         cd = q.dtype
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
-        logits = logits / math.sqrt(q.shape[-1])
-        if mask is not None:
-            logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
-        probs = jax.nn.softmax(logits, axis=-1)
-        probs = dropout(probs, self.dropout_rate, keys).astype(cd)
+        probs = dropout(attention_weights(q, k, mask), self.dropout_rate, keys).astype(cd)
         return jnp.einsum("bhqk,bkhd->bqhd", probs, v, preferred_element_type=dot_output_dtype(cd))
 
     def attend_flash(self, q, k, v, mask, keys: Keys | None):
