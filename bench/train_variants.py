@@ -45,7 +45,7 @@ that after). Variants (join with + to combine, e.g. maxpool_vjp+s2d_conv1):
   dkdv_keys_first   with flash: the dk/dv kernel that holds every tile keys × queries
                     (flash_attention._dkdv_kernel_keys_first: no transposed register tiles) at
                     every length; flash's default takes it in float32 from 512 queries on (the
-                    encoder's 902; it was slower for the decoder's 100; bf16 steps gained
+                    encoder's 902; alone it was slower for the decoder's 100 on one H100; bf16 steps gained
                     nothing). The same sums
   dkdv_queries_first with flash: the queries × keys dk/dv kernel at every length (flash's
                     default before 2026-12-25). The same sums

@@ -247,10 +247,11 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, valid_ref, do_ref, lse_ref, delt
 _dkdv_kernel_keys_first = functools.partial(_dkdv_kernel, keys_first=True)
 
 
-# Per dtype, the queries from which the keys-first dk/dv kernel is used (H100, bench/RESULTS.md):
-# alone it is 11-14 % faster over the encoder's 902 tokens in both dtypes and 4-45 % slower for the
-# decoder's 100 queries on 902 keys; from 512 queries on, the float32 train step gains 1.5-2 %,
-# the bf16 one nothing (0.5-0.9 % slower, inside the spread), so bf16 keeps the other kernel.
+# Per dtype, the queries from which the keys-first dk/dv kernel is used (H100s, bench/RESULTS.md):
+# alone it was 5-14 % faster over the encoder's 902 tokens in float32 on two machines (bf16 0-11 %),
+# and on the shorter shapes faster on one machine, slower on the other; from 512 queries on, the
+# float32 train step gains 1.5-2 %, the bf16 one nothing (0.5-0.9 % slower, inside the spread),
+# so bf16 keeps the other kernel.
 KEYS_FIRST_MIN_QUERIES = {jnp.dtype(jnp.float32): 512}
 
 
